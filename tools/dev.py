@@ -1,0 +1,63 @@
+#!/usr/bin/env python3
+"""Bootstrap and run: creates ./.venv on first use, installs the project into it, runs a command.
+
+    python3 tools/dev.py test [pytest args]     # the test suite (ruff + pytest)
+    python3 tools/dev.py run CMD [args]         # a console script from the venv, e.g. sitl-flight
+
+Only the standard library is used here, so it works with nothing but Python 3.11 installed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+STAMP = VENV / ".installed-stamp"
+
+
+def _stamp_text() -> str:
+    return hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+
+
+def ensure_venv() -> None:
+    """Create the venv and (re)install the project when pyproject.toml changed."""
+    if not (BIN / "python").exists():
+        print(f"[dev] creating virtual environment in {VENV}", flush=True)
+        venv.EnvBuilder(with_pip=True, clear=True).create(VENV)
+    if STAMP.exists() and STAMP.read_text() == _stamp_text():
+        return
+    print("[dev] installing project and test extras (first run only)", flush=True)
+    pip = [str(BIN / "python"), "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run([*pip, "install", "--upgrade", "pip"], check=True)
+    subprocess.run([*pip, "install", "-e", f"{ROOT}[test]"], check=True)
+    STAMP.write_text(_stamp_text())
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("test", "run"):
+        print(__doc__)
+        return 2
+    ensure_venv()
+    env = dict(os.environ, MPLBACKEND="Agg")
+    if argv[0] == "test":
+        lint = subprocess.run([str(BIN / "ruff"), "check", str(ROOT)], cwd=ROOT, env=env)
+        if lint.returncode != 0:
+            return lint.returncode
+        return subprocess.run(
+            [str(BIN / "python"), "-m", "pytest", *argv[1:]], cwd=ROOT, env=env
+        ).returncode
+    if len(argv) < 2:
+        print("usage: tools/dev.py run CMD [args]")
+        return 2
+    return subprocess.run([str(BIN / argv[1]), *argv[2:]], cwd=ROOT, env=env).returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
