@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from companion.control.allocation import Allocator, MotorModel
+from companion.control.vehicle import VehicleModel
 from companion.params import ConfigError
 
 AIRFRAME_DIR = Path(__file__).parent / "airframes"
@@ -88,7 +90,9 @@ def _num(d: dict[str, Any], key: str, where: str, lo: float, hi: float) -> float
     return float(v)
 
 
-def _vec(d: dict[str, Any], key: str, where: str, n: int | None, lo: float, hi: float) -> np.ndarray:
+def _vec(
+    d: dict[str, Any], key: str, where: str, n: int | None, lo: float, hi: float
+) -> np.ndarray:
     if key not in d:
         raise ConfigError(f"{where}: missing key {key!r}")
     v = d[key]
@@ -167,3 +171,22 @@ def load_airframe(name_or_path: str | Path) -> Airframe:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return airframe_from_dict(data, str(path))
+
+
+def vehicle_model(af: Airframe) -> VehicleModel:
+    """The controllers' view of this airframe (mass, inertia, thrust range)."""
+    t_min = af.n_rotors * af.thrust_coeff_n_per_rad2_s2 * af.omega_min_rad_s**2
+    return VehicleModel.from_numbers(af.mass_kg, af.inertia_kg_m2, af.max_thrust_n, t_min,
+                                     source=af.name)
+
+
+def allocator(af: Airframe) -> Allocator:
+    """Pseudo-inverse allocator over this airframe's rotors and speed limits."""
+    return Allocator(af.effectiveness, af.omega_min_rad_s, af.omega_max_rad_s)
+
+
+def motor_model(af: Airframe, actuators: str) -> MotorModel:
+    """The motor lag the companion should assume: none for the ``ideal`` actuators."""
+    if actuators == "ideal":
+        return MotorModel()
+    return MotorModel(af.tau_up_s, af.tau_down_s)
