@@ -96,7 +96,9 @@ def position_init(gains: NdobGains, est: StateEstimate, vehicle: VehicleModel) -
     )
 
 
-def limit_thrust_vector(u: np.ndarray, tilt_max_rad: float, f_min: float, f_max: float) -> np.ndarray:
+def limit_thrust_vector(
+    u: np.ndarray, tilt_max_rad: float, f_min: float, f_max: float
+) -> np.ndarray:
     """Keep u within ``tilt_max`` of +z (NED down = thrust up) and its norm in [f_min, f_max].
 
     The vertical part has priority: u_z ≥ f_min·cos(tilt) (handles u_z ≤ 0, where the
@@ -231,7 +233,9 @@ class CommandFilter:
         return x_new, acc
 
 
-def attitude_init(gains: NdobGains, est: StateEstimate, euler_d_rad: np.ndarray) -> AttitudeLoopState:
+def attitude_init(
+    gains: NdobGains, est: StateEstimate, euler_d_rad: np.ndarray
+) -> AttitudeLoopState:
     w = np.array(est.omega_frd_rad_s, dtype=float)
     return AttitudeLoopState(z_eta=-gains.keta * w, omega_prev_frd_rad_s=w,
                              cf_x=CommandFilter.initial(euler_d_rad))

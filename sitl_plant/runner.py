@@ -1,0 +1,197 @@
+"""In-process lockstep runner: plant physics, disturbances, sensors, EKF and a controller in
+one loop, at fixed rates. The MAVLink runs reuse the same pieces across processes.
+
+Timeline per control step (every ``control_every`` physics steps):
+sensors release what was sampled ``latency`` ago → EKF step → controller step → the
+command is held (zero-order) over the next ``control_every`` physics steps.
+
+A pre-roll of ``PREROLL_S`` runs before t = 0 with the reference held at p_d(0) and no
+disturbance, so the EKF is initialised and converged when the trajectory starts; the vehicle
+starts at rest, level, rotors at hover speed, at p_d(0).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from companion.control.base import ControlOutput, Controller
+from companion.control.ndob import NdobController
+from companion.control.pid import PidController
+from companion.estimation.ekf import ekf_init, ekf_step
+from companion.geometry import wrap_pi
+from companion.types import (
+    AttitudeSample,
+    PositionSample,
+    StateEstimate,
+    TrajectoryPoint,
+)
+from sitl_plant.airframe import allocator, motor_model, vehicle_model
+from sitl_plant.logs import RunLog, run_columns
+from sitl_plant.metrics import RunMetrics, compute_metrics
+from sitl_plant.physics import ExternalInputs, Plant, RigidBodyState
+from sitl_plant.scenario import Scenario
+from sitl_plant.sensors import SensorSuite
+
+PREROLL_S = 1.0
+CONTROLLERS = ("ndob", "pid")
+
+
+def build_controller(name: str, scenario: Scenario) -> Controller:
+    """The named controller, configured from the scenario (same allocation for both)."""
+    af = scenario.airframe
+    veh = vehicle_model(af)
+    alloc = allocator(af)
+    dt = scenario.control_dt_s
+    if name == "ndob":
+        return NdobController(scenario.ndob, veh, alloc, motor_model(af, scenario.actuators), dt)
+    if name == "pid":
+        return PidController(scenario.pid, veh, alloc)
+    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    controller: str
+    log: RunLog
+    metrics: RunMetrics
+
+
+def _truth_estimate(t_s: float, s: RigidBodyState) -> StateEstimate:
+    return StateEstimate(t_s, s.pos_ned_m, s.vel_ned_m_s, s.euler_rad, s.omega_frd_rad_s)
+
+
+def _held(ref: TrajectoryPoint) -> TrajectoryPoint:
+    z = np.zeros(3)
+    return TrajectoryPoint(ref.pos_ned_m, z, z, z, ref.yaw_rad)
+
+
+def run_inproc(
+    scenario: Scenario,
+    controller: str,
+    *,
+    seed: int | None = None,
+    disturbance_scale: float = 1.0,
+    csv_path: Path | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunResult:
+    """Fly ``scenario`` with ``controller`` ("ndob" | "pid") in lockstep, in this process."""
+    wall0 = time.perf_counter()
+    seed = scenario.run.seed if seed is None else seed
+    af = scenario.airframe
+    plant = Plant(af, actuators=scenario.actuators)
+    dist = scenario.disturbance(seed=seed, scale=disturbance_scale)
+    ctrl = build_controller(controller, scenario)
+    sensors = SensorSuite(scenario.sensors, seed=np.random.SeedSequence([seed, 1]))
+    use_ekf = scenario.estimator_enabled
+    traj = scenario.trajectory
+    inv_j = 1.0 / af.inertia_kg_m2
+    m = af.mass_kg
+
+    h = scenario.physics_dt_s
+    every = scenario.control_every
+    dt_c = scenario.control_dt_s
+    n_pre = round(PREROLL_S / h / every) * every
+    n_run = round(scenario.run.duration_s / h)
+    n_total = n_pre + n_run
+
+    ref0 = traj.sample(0.0)
+    state = RigidBodyState.hover(af, ref0.pos_ned_m, ref0.yaw_rad)
+    cmd = plant.hover_command()
+    cols = run_columns(af.n_rotors)
+    log = RunLog(cols, n_run // every + 2, csv_path)
+    ekf_state = None
+    last_att: AttitudeSample | None = None
+    last_pos: PositionSample | None = None
+    ctrl_state = None
+    out: ControlOutput | None = None
+    pending: list = []
+    zero_ext = ExternalInputs.zero()
+    last_progress = -1.0
+    plant_out = None
+    ext = zero_ext
+    try:
+        for k in range(n_total):
+            t = (k - n_pre) * h
+            if k % every == 0:
+                estimate: StateEstimate | None
+                if use_ekf:
+                    for s in pending:
+                        if isinstance(s, AttitudeSample):
+                            last_att = s
+                        elif isinstance(s, PositionSample):
+                            last_pos = s
+                    if ekf_state is None and last_att is not None and last_pos is not None:
+                        ekf_state = ekf_init(scenario.ekf, last_att, last_pos)
+                        pending = [s for s in pending if s.time_s > ekf_state.time_s]
+                    estimate = None
+                    if ekf_state is not None:
+                        ekf_state, estimate = ekf_step(ekf_state, pending, t, scenario.ekf)
+                    pending = []
+                else:
+                    pending = []
+                    estimate = _truth_estimate(t, state)
+                if estimate is not None:
+                    ref = traj.sample(t) if t >= 0.0 else _held(ref0)
+                    if ctrl_state is None:
+                        ctrl_state = ctrl.init(estimate)
+                    ctrl_state, out = ctrl.step(ctrl_state, estimate, ref, dt_c)
+                    cmd = out.command
+                    if t >= -1e-12:
+                        _log_row(log, t, state, ref, estimate, out, plant_out, ext, m, inv_j)
+                if progress is not None and t >= 0 and t - last_progress >= 0.5:
+                    progress(t)
+                    last_progress = t
+            ext = dist.sample(t) if t >= 0.0 else zero_ext
+            state, plant_out = plant.step(state, cmd, ext, h)
+            # Sensors see the truth after every physics step (each on its own sample grid);
+            # what they release is handed to the EKF at the next control step.
+            pending.extend(sensors.poll(t + h, state, plant_out))
+    finally:
+        log.close()
+    if progress is not None:
+        progress(scenario.run.duration_s)
+    wall = time.perf_counter() - wall0
+    metrics = compute_metrics(log, scenario.metrics, controller, wall)
+    return RunResult(controller, log, metrics)
+
+
+def _log_row(
+    log: RunLog,
+    t: float,
+    s: RigidBodyState,
+    ref: TrajectoryPoint,
+    est: StateEstimate,
+    out: ControlOutput,
+    po,  # PlantOutput | None
+    ext: ExternalInputs,
+    m: float,
+    inv_j: np.ndarray,
+) -> None:
+    euler = s.euler_rad
+    r = s.rotation
+    if po is not None:
+        thrust, tau = po.thrust_n, po.torque_frd_nm
+        # Lumped disturbances as the observers define them: everything but rotors and gravity.
+        dp_true = r @ (po.specific_force_frd_m_s2 + np.array([0.0, 0.0, thrust / m]))
+        deta_true = po.ang_accel_frd_rad_s2 - tau * inv_j
+    else:
+        thrust, tau = out.command.wrench.thrust_n, out.command.wrench.torque_frd_nm
+        dp_true = deta_true = np.zeros(3)
+    att_err = math.sqrt(float(np.sum(wrap_pi(euler - out.euler_sp_rad) ** 2)))
+    row = np.concatenate([
+        [t], s.pos_ned_m, s.vel_ned_m_s, euler, s.omega_frd_rad_s,
+        ref.pos_ned_m, ref.vel_ned_m_s, out.euler_sp_rad,
+        est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
+        [out.requested.thrust_n], out.requested.torque_frd_nm,
+        [thrust], tau, s.rotor_omega_rad_s,
+        dp_true, out.d_p_hat_m_s2, deta_true, out.d_eta_hat_rad_s2,
+        ext.wind_ned_m_s,
+        [float(np.linalg.norm(s.pos_ned_m - ref.pos_ned_m)), att_err],
+    ])
+    log.append(row)
