@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.control.allocation import Allocator, MotorModel
+from companion.control.allocation import Allocator, MotorModel, UnlimitedAllocator
 from companion.control.vehicle import VehicleModel
 from companion.params import ConfigError
 
@@ -180,8 +180,11 @@ def vehicle_model(af: Airframe) -> VehicleModel:
                                      source=af.name)
 
 
-def allocator(af: Airframe) -> Allocator:
-    """Pseudo-inverse allocator over this airframe's rotors and speed limits."""
+def allocator(af: Airframe, actuators: str = "rotors") -> Allocator | UnlimitedAllocator:
+    """Pseudo-inverse allocator over this airframe's rotors and speed limits; for the
+    ``ideal`` actuators, the paper's unlimited pass-through."""
+    if actuators == "ideal":
+        return UnlimitedAllocator(af.effectiveness)
     return Allocator(af.effectiveness, af.omega_min_rad_s, af.omega_max_rad_s)
 
 

@@ -46,7 +46,7 @@ def build_controller(name: str, scenario: Scenario) -> Controller:
     """The named controller, configured from the scenario (same allocation for both)."""
     af = scenario.airframe
     veh = vehicle_model(af)
-    alloc = allocator(af)
+    alloc = allocator(af, scenario.actuators)
     dt = scenario.control_dt_s
     if name == "ndob":
         return NdobController(scenario.ndob, veh, alloc, motor_model(af, scenario.actuators), dt)

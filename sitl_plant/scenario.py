@@ -150,7 +150,10 @@ def scenario_from_dict(d: dict[str, Any], source: str) -> Scenario:
     airframe_path = Path(airframe_name)
     if airframe_path.suffix and not airframe_path.is_absolute():
         airframe_path = Path(source).parent / airframe_path
-    airframe = load_airframe(airframe_path if airframe_path.suffix else airframe_name)
+    try:
+        airframe = load_airframe(airframe_path if airframe_path.suffix else airframe_name)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: [vehicle].airframe: {exc}") from None
     dist = d.get("disturbance", [])
     if not isinstance(dist, list) or not all(isinstance(x, dict) for x in dist):
         raise ConfigError(f"{source}: disturbances must be given as [[disturbance]] tables")

@@ -116,11 +116,41 @@ class MotorModel:
     tau_up_s: float = 0.0
     tau_down_s: float = 0.0
 
+    @property
+    def instantaneous(self) -> bool:
+        return self.tau_up_s <= 0.0 and self.tau_down_s <= 0.0
+
     def predict(self, omega_rad_s: np.ndarray, cmd_rad_s: np.ndarray, dt_s: float) -> np.ndarray:
         """Rotor speeds after ``dt_s`` of the held command (exact exponential per rotor)."""
-        if self.tau_up_s <= 0.0 and self.tau_down_s <= 0.0:
+        if self.instantaneous:
             return cmd_rad_s.copy()
         a_up = math.exp(-dt_s / self.tau_up_s) if self.tau_up_s > 0 else 0.0
         a_dn = math.exp(-dt_s / self.tau_down_s) if self.tau_down_s > 0 else 0.0
         a = np.where(cmd_rad_s >= omega_rad_s, a_up, a_dn)
         return cmd_rad_s + (omega_rad_s - cmd_rad_s) * a
+
+
+@dataclass(frozen=True)
+class UnlimitedAllocator:
+    """The paper's idealised actuators: the requested wrench is applied as is, without rotor
+    limits. Rotor speeds are reported (from M†, negative squares shown as 0) for logs only."""
+
+    effectiveness: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_pinv", np.linalg.pinv(np.asarray(self.effectiveness, float)))
+
+    def allocate(self, thrust_n: float, torque_frd_nm: np.ndarray) -> Allocation:
+        w = np.array([thrust_n, torque_frd_nm[0], torque_frd_nm[1], torque_frd_nm[2]], float)
+        omega_sq = self._pinv @ w
+        return Allocation(
+            omega_rad_s=np.sqrt(np.maximum(omega_sq, 0.0)),
+            achieved=WrenchCommand(float(thrust_n), np.array(torque_frd_nm, dtype=float)),
+            rp_scale=1.0,
+            yaw_scale=1.0,
+            thrust_shifted=False,
+        )
+
+    def wrench_of(self, omega_rad_s: np.ndarray) -> WrenchCommand:
+        w = self.effectiveness @ (np.asarray(omega_rad_s, dtype=float) ** 2)
+        return WrenchCommand(float(w[0]), w[1:4].copy())

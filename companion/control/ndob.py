@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from companion.control.allocation import Allocator, MotorModel
+from companion.control.allocation import Allocator, MotorModel, UnlimitedAllocator
 from companion.control.base import ControlOutput, require_finite
 from companion.control.vehicle import VehicleModel
 from companion.geometry import GRAVITY_M_S2, euler_to_rotation, wrap_pi
@@ -292,7 +292,7 @@ class NdobController:
 
     gains: NdobGains
     vehicle: VehicleModel
-    allocator: Allocator
+    allocator: Allocator | UnlimitedAllocator
     motor: MotorModel
     dt_s: float
     name: str = "ndob"
@@ -337,7 +337,12 @@ class NdobController:
             self.cmd_filter,
         )
         alloc = self.allocator.allocate(pos_out.thrust_n, att_out.torque_frd_nm)
-        if g.obs_feed == 1:
+        if g.obs_feed == 1 and self.motor.instantaneous:
+            # No lag: what the actuators produce is what the allocation achieved.
+            rotor_pred = alloc.omega_rad_s
+            thrust_applied = alloc.achieved.thrust_n
+            torque_applied = alloc.achieved.torque_frd_nm
+        elif g.obs_feed == 1:
             w0, cmd = state.rotor_omega_pred_rad_s, alloc.omega_rad_s
             rotor_pred = self.motor.predict(w0, cmd, dt_s)
             w_mid = self.motor.predict(w0, cmd, 0.5 * dt_s)
