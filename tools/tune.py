@@ -1,19 +1,19 @@
 #!/usr/bin/env python3
-"""Reproducible tuning of the cascade-PID baseline, so the comparison with NDOB is fair.
+"""Reproducible gain tuning, the same procedure for both controllers, so the comparison is fair.
 
-Procedure (docs/results.md): start from PX4's defaults; search the position/velocity/attitude
-gains that matter for tracking — MPC_XY_P, MPC_Z_P, MPC_XY_VEL_P/I/D_ACC, MPC_Z_VEL_P/I_ACC,
-MC_ROLL_P = MC_PITCH_P — with Nelder–Mead in log-gain space, within the declared parameter
-bounds, minimising
+Procedure (docs/results.md): start from the defaults (PX4's for the PID); search the gains that
+matter for tracking — PID: MPC_XY_P, MPC_Z_P, MPC_XY_VEL_P/I/D_ACC, MPC_Z_VEL_P/I_ACC,
+MC_ROLL_P = MC_PITCH_P; NDOB: K1, K2, K_p, K3, K4, K_eta, the command-filter ωn — with
+Nelder–Mead in log-gain space, within the declared parameter bounds, minimising
 
     J = rms e_p + 0.5 · rms e_att + 10 · max(0, max e_p − 1 m)        (window as in metrics)
 
 on the scenario flown with a *tuning seed* (default 1001) that the evaluation (seed 1) never
-uses. MPC_TILT_MAX is set to 45° (PX4's default, and NDOB's limit). The rate loop keeps its
-loop-shaped defaults (companion/control/pid.py). Prints the [controller.pid] table to paste
+uses. PID: MPC_TILT_MAX is set to 45° (PX4's default, and NDOB's limit); the rate loop keeps
+its loop-shaped defaults (companion/control/pid.py). Prints the [controller.*] table to paste
 into the scenario file.
 
-    python3 tools/dev.py run python tools/tune_pid.py --scenario paper --evals 150
+    .venv/bin/python tools/tune.py --controller pid --scenario paper --evals 150
 """
 
 from __future__ import annotations
@@ -28,23 +28,33 @@ from scipy.optimize import minimize
 from sitl_plant.runner import run_inproc
 from sitl_plant.scenario import load_scenario
 
-TUNED = ("xy_p", "z_p", "xy_vel_p", "xy_vel_i", "xy_vel_d", "z_vel_p", "z_vel_i", "roll_p")
+TUNED = {
+    "pid": ("xy_p", "z_p", "xy_vel_p", "xy_vel_i", "xy_vel_d", "z_vel_p", "z_vel_i", "roll_p"),
+    "ndob": ("k1", "k2", "kp", "k3", "k4", "keta", "cf_wn"),
+}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", choices=sorted(TUNED), default="pid")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=1001, help="tuning seed (not the eval seed)")
     ap.add_argument("--evals", type=int, default=150)
     args = ap.parse_args()
     base = load_scenario(args.scenario)
-    start = dataclasses.replace(base.pid, tilt_max_deg=45.0)
-    x0 = np.log([max(getattr(start, f), 0.05) for f in TUNED])
+    ctrl = args.controller
+    tuned = TUNED[ctrl]
+    if ctrl == "pid":
+        start = dataclasses.replace(base.pid, tilt_max_deg=45.0)
+    else:
+        start = base.ndob
+    x0 = np.log([max(getattr(start, f), 0.05) for f in tuned])
     best: dict = {"j": math.inf}
 
     def gains_of(x: np.ndarray):
-        vals = {f: float(np.exp(v)) for f, v in zip(TUNED, x, strict=True)}
-        vals["pitch_p"] = vals["roll_p"]
+        vals = {f: float(np.exp(v)) for f, v in zip(tuned, x, strict=True)}
+        if ctrl == "pid":
+            vals["pitch_p"] = vals["roll_p"]
         from companion.params import specs
 
         for s in specs(type(start)):
@@ -54,9 +64,9 @@ def main() -> None:
 
     def cost(x: np.ndarray) -> float:
         g = gains_of(x)
-        sc = dataclasses.replace(base, pid=g)
+        sc = dataclasses.replace(base, **{ctrl: g})
         try:
-            m = run_inproc(sc, "pid", seed=args.seed).metrics
+            m = run_inproc(sc, ctrl, seed=args.seed).metrics
         except ValueError:
             return 1e3
         j = m.rms_pos_error_m + 0.5 * m.rms_att_error_rad + 10 * max(0.0, m.max_pos_error_m - 1)
@@ -65,16 +75,17 @@ def main() -> None:
         if j < best["j"]:
             best.update(j=j, gains=g, metrics=m)
             print(f"J={j:.4f} rms_p={m.rms_pos_error_m:.4f} max_p={m.max_pos_error_m:.4f} "
-                  + " ".join(f"{f}={getattr(g, f):.3f}" for f in TUNED), flush=True)
+                  + " ".join(f"{f}={getattr(g, f):.3f}" for f in tuned), flush=True)
         return j
 
     minimize(cost, x0, method="Nelder-Mead",
              options={"maxfev": args.evals, "xatol": 0.02, "fatol": 1e-4, "initial_simplex":
                       np.vstack([x0] + [x0 + 0.5 * np.eye(len(x0))[i] for i in range(len(x0))])})
     g = best["gains"]
-    print("\n[controller.pid]  # tools/tune_pid.py --scenario "
+    print(f"\n[controller.{ctrl}]  # tools/tune.py --controller {ctrl} --scenario "
           f"{args.scenario} --seed {args.seed} --evals {args.evals}: J = {best['j']:.4f}")
-    for f in (*TUNED, "pitch_p", "tilt_max_deg"):
+    extra = ("pitch_p", "tilt_max_deg") if ctrl == "pid" else ()
+    for f in (*tuned, *extra):
         print(f"{f} = {getattr(g, f):.4g}")
 
 
