@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.control.base import ControlOutput, Controller
+from companion.control.base import Controller, ControlOutput
 from companion.control.ndob import NdobController
 from companion.control.pid import PidController
 from companion.estimation.ekf import ekf_init, ekf_step

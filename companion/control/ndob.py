@@ -50,9 +50,9 @@ class NdobGains(ParamGroup):
                          "attitude command filter natural frequency")
     cf_zeta: float = param("NDOB_CF_ZETA", 1.0, 0.3, 2.0, "", "attitude command filter damping")
     tilt_max_deg: float = param("NDOB_TILT_MAX", 45.0, 5.0, 80.0, "deg", "maximum tilt of u")
-    obs_feed: int = param("NDOB_OBS_FEED", 1, 0, 1, "",
-                          "observer input: 0 commanded, 1 realised (allocated + measured)",
-                          is_int=True)
+    obs_feed: int = param("NDOB_OBS_FEED", 1, 0, 2, "",
+                          "observer inputs: 0 commanded u, τ; 1 realised u, τ; "
+                          "2 commanded u, realised τ", is_int=True)
     dp_max: float = param("NDOB_DP_MAX", 20.0, 0.0, 100.0, "m/s^2",
                           "clamp on |d_p estimate| per axis")
     deta_max: float = param("NDOB_DETA_MAX", 200.0, 0.0, 2000.0, "rad/s^2",
@@ -284,6 +284,7 @@ class NdobState:
     rotor_omega_pred_rad_s: np.ndarray  # (N,) companion's model of the rotor speeds
     thrust_applied_n: float  # realised collective over the last interval
     torque_applied_frd_nm: np.ndarray  # (3,) realised torque over the last interval
+    torque_requested_frd_nm: np.ndarray  # (3,) the torque law's output of the last step
 
 
 @dataclass(frozen=True)
@@ -313,6 +314,7 @@ class NdobController:
             rotor_omega_pred_rad_s=hover.omega_rad_s,
             thrust_applied_n=hover.achieved.thrust_n,
             torque_applied_frd_nm=hover.achieved.torque_frd_nm,
+            torque_requested_frd_nm=np.zeros(3),
         )
 
     def step(
@@ -322,13 +324,16 @@ class NdobController:
                        est.omega_frd_rad_s, ref.pos_ned_m, ref.vel_ned_m_s, ref.acc_ned_m_s2,
                        ref.yaw_rad, dt_s)
         g = self.gains
+        # Observer inputs (NDOB_OBS_FEED): realised = what the rotors made, the thrust along
+        # the measured body z axis; commanded = what the laws asked for last step.
         if g.obs_feed == 1:
-            # Realised thrust vector: the thrust the rotors made, along the measured body z.
             u_applied = state.thrust_applied_n * euler_to_rotation(est.euler_rad)[:, 2]
-            tau_applied = state.torque_applied_frd_nm
         else:
             u_applied = state.pos.u_prev_ned_n
-            tau_applied = state.torque_applied_frd_nm  # replaced by the commanded τ below
+        if g.obs_feed == 0:
+            tau_applied = state.torque_requested_frd_nm
+        else:
+            tau_applied = state.torque_applied_frd_nm
         pos_state, pos_out = position_step(
             state.pos, est, ref, u_applied, dt_s, g, self.vehicle
         )
@@ -337,12 +342,11 @@ class NdobController:
             self.cmd_filter,
         )
         alloc = self.allocator.allocate(pos_out.thrust_n, att_out.torque_frd_nm)
-        if g.obs_feed == 1 and self.motor.instantaneous:
+        if self.motor.instantaneous:
             # No lag: what the actuators produce is what the allocation achieved.
             rotor_pred = alloc.omega_rad_s
-            thrust_applied = alloc.achieved.thrust_n
-            torque_applied = alloc.achieved.torque_frd_nm
-        elif g.obs_feed == 1:
+            realised = alloc.achieved
+        else:
             w0, cmd = state.rotor_omega_pred_rad_s, alloc.omega_rad_s
             rotor_pred = self.motor.predict(w0, cmd, dt_s)
             w_mid = self.motor.predict(w0, cmd, 0.5 * dt_s)
@@ -350,11 +354,8 @@ class NdobController:
             realised = self.allocator.wrench_of(
                 np.sqrt((w0 * w0 + 4.0 * w_mid * w_mid + rotor_pred * rotor_pred) / 6.0)
             )
-            thrust_applied, torque_applied = realised.thrust_n, realised.torque_frd_nm
-        else:
-            rotor_pred = alloc.omega_rad_s
-            thrust_applied, torque_applied = pos_out.thrust_n, att_out.torque_frd_nm
-        new_state = NdobState(pos_state, att_state, rotor_pred, thrust_applied, torque_applied)
+        new_state = NdobState(pos_state, att_state, rotor_pred, realised.thrust_n,
+                              realised.torque_frd_nm, att_out.torque_frd_nm)
         out = ControlOutput(
             command=ActuatorCommand(alloc.omega_rad_s, alloc.achieved),
             requested=WrenchCommand(pos_out.thrust_n, att_out.torque_frd_nm),
