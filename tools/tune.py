@@ -32,6 +32,11 @@ TUNED = {
     "pid": ("xy_p", "z_p", "xy_vel_p", "xy_vel_i", "xy_vel_d", "z_vel_p", "z_vel_i", "roll_p"),
     "ndob": ("k1", "k2", "kp", "k3", "k4", "keta", "cf_wn"),
 }
+# --inner (PID): also the attitude-rate loops; pitch copies roll.
+INNER = ("yaw_p", "roll_rate_p", "roll_rate_i", "roll_int_lim", "yaw_rate_p", "yaw_rate_i",
+         "yaw_int_lim")
+PITCH_OF = {"roll_p": "pitch_p", "roll_rate_p": "pitch_rate_p", "roll_rate_i": "pitch_rate_i",
+            "roll_int_lim": "pitch_int_lim"}
 
 
 def main() -> None:
@@ -40,10 +45,11 @@ def main() -> None:
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=1001, help="tuning seed (not the eval seed)")
     ap.add_argument("--evals", type=int, default=150)
+    ap.add_argument("--inner", action="store_true", help="PID: tune the rate loops too")
     args = ap.parse_args()
     base = load_scenario(args.scenario)
     ctrl = args.controller
-    tuned = TUNED[ctrl]
+    tuned = TUNED[ctrl] + (INNER if args.inner and ctrl == "pid" else ())
     if ctrl == "pid":
         start = dataclasses.replace(base.pid, tilt_max_deg=45.0)
     else:
@@ -54,7 +60,7 @@ def main() -> None:
     def gains_of(x: np.ndarray):
         vals = {f: float(np.exp(v)) for f, v in zip(tuned, x, strict=True)}
         if ctrl == "pid":
-            vals["pitch_p"] = vals["roll_p"]
+            vals.update({PITCH_OF[f]: vals[f] for f in PITCH_OF if f in vals})
         from companion.params import specs
 
         for s in specs(type(start)):
@@ -83,8 +89,10 @@ def main() -> None:
                       np.vstack([x0] + [x0 + 0.5 * np.eye(len(x0))[i] for i in range(len(x0))])})
     g = best["gains"]
     print(f"\n[controller.{ctrl}]  # tools/tune.py --controller {ctrl} --scenario "
-          f"{args.scenario} --seed {args.seed} --evals {args.evals}: J = {best['j']:.4f}")
-    extra = ("pitch_p", "tilt_max_deg") if ctrl == "pid" else ()
+          f"{args.scenario} --seed {args.seed} --evals {args.evals}"
+          f"{' --inner' if args.inner else ''}: J = {best['j']:.4f}")
+    extra = (*(PITCH_OF[f] for f in tuned if f in PITCH_OF), "tilt_max_deg") \
+        if ctrl == "pid" else ()
     for f in (*tuned, *extra):
         print(f"{f} = {getattr(g, f):.4g}")
 

@@ -729,8 +729,8 @@ class PidController:
     ``allocator`` needs ``allocate(thrust_n, torque_frd_nm)`` returning an object with
     ``omega_rad_s`` and ``achieved`` (a WrenchCommand), as companion.control.allocation's.
     The per-axis sign of (requested − achieved) torque is fed back as the rate integrators'
-    saturation status. ``d_p_hat``/``d_eta_hat`` report minus the integrators: in steady state
-    they estimate the specific-force and angular-acceleration disturbances.
+    saturation status. The PID has no disturbance observer: ``d_p_hat``/``d_eta_hat`` are zero
+    (its integrators, which absorb constant disturbances, are in the state).
     """
 
     gains: PidGains
@@ -754,11 +754,10 @@ class PidController:
             for r, a in zip(out.torque_frd_nm.tolist(), np.asarray(ach).tolist(), strict=True)
         )
         new = replace(new, torque_saturation=sat)
-        iv, ir = new.vel.int_acc_ned_m_s2, new.rate.int_acc_frd_rad_s2
         return new, ControlOutput(
             command=ActuatorCommand(alloc.omega_rad_s, alloc.achieved),
             requested=WrenchCommand(out.thrust_n, out.torque_frd_nm),
             euler_sp_rad=out.euler_sp_rad,
-            d_p_hat_m_s2=-_arr(iv),
-            d_eta_hat_rad_s2=-_arr(ir),
+            d_p_hat_m_s2=np.zeros(3),
+            d_eta_hat_rad_s2=np.zeros(3),
         )
