@@ -34,9 +34,9 @@ from companion.types import (
 from sitl_plant.airframe import allocator, motor_model, vehicle_model
 from sitl_plant.logs import RunLog, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
-from sitl_plant.physics import ExternalInputs, Plant, RigidBodyState
+from sitl_plant.physics import ExternalInputs, RigidBodyState
 from sitl_plant.scenario import Scenario
-from sitl_plant.sensors import SensorSuite
+from sitl_plant.sim import Simulation
 
 PREROLL_S = 1.0
 CONTROLLERS = ("ndob", "pid")
@@ -82,76 +82,61 @@ def run_inproc(
 ) -> RunResult:
     """Fly ``scenario`` with ``controller`` ("ndob" | "pid") in lockstep, in this process."""
     wall0 = time.perf_counter()
-    seed = scenario.run.seed if seed is None else seed
     af = scenario.airframe
-    plant = Plant(af, actuators=scenario.actuators)
-    dist = scenario.disturbance(seed=seed, scale=disturbance_scale)
     ctrl = build_controller(controller, scenario)
-    sensors = SensorSuite(scenario.sensors, seed=np.random.SeedSequence([seed, 1]))
     use_ekf = scenario.estimator_enabled
     traj = scenario.trajectory
     inv_j = 1.0 / af.inertia_kg_m2
     m = af.mass_kg
-
-    h = scenario.physics_dt_s
     every = scenario.control_every
     dt_c = scenario.control_dt_s
-    n_pre = round(PREROLL_S / h / every) * every
-    n_run = round(scenario.run.duration_s / h)
-    n_total = n_pre + n_run
+    n_pre = round(PREROLL_S / scenario.physics_dt_s / every) * every
+    n_total = n_pre + round(scenario.run.duration_s / scenario.physics_dt_s)
+    sim = Simulation(scenario, seed=seed, disturbance_scale=disturbance_scale,
+                     preroll_steps=n_pre)
 
     ref0 = traj.sample(0.0)
-    state = RigidBodyState.hover(af, ref0.pos_ned_m, ref0.yaw_rad)
-    cmd = plant.hover_command()
-    cols = run_columns(af.n_rotors)
-    log = RunLog(cols, n_run // every + 2, csv_path)
+    cmd = sim.plant.hover_command()
+    log = RunLog(run_columns(af.n_rotors), (n_total - n_pre) // every + 2, csv_path)
     ekf_state = None
     last_att: AttitudeSample | None = None
     last_pos: PositionSample | None = None
     ctrl_state = None
-    out: ControlOutput | None = None
     pending: list = []
-    zero_ext = ExternalInputs.zero()
     last_progress = -1.0
-    plant_out = None
-    ext = zero_ext
     try:
-        for k in range(n_total):
-            t = (k - n_pre) * h
-            if k % every == 0:
-                estimate: StateEstimate | None
-                if use_ekf:
-                    for s in pending:
-                        if isinstance(s, AttitudeSample):
-                            last_att = s
-                        elif isinstance(s, PositionSample):
-                            last_pos = s
-                    if ekf_state is None and last_att is not None and last_pos is not None:
-                        ekf_state = ekf_init(scenario.ekf, last_att, last_pos)
-                        pending = [s for s in pending if s.time_s > ekf_state.time_s]
-                    estimate = None
-                    if ekf_state is not None:
-                        ekf_state, estimate = ekf_step(ekf_state, pending, t, scenario.ekf)
-                    pending = []
-                else:
-                    pending = []
-                    estimate = _truth_estimate(t, state)
-                if estimate is not None:
-                    ref = traj.sample(t) if t >= 0.0 else _held(ref0)
-                    if ctrl_state is None:
-                        ctrl_state = ctrl.init(estimate)
-                    ctrl_state, out = ctrl.step(ctrl_state, estimate, ref, dt_c)
-                    cmd = out.command
-                    if t >= -1e-12:
-                        _log_row(log, t, state, ref, estimate, out, plant_out, ext, m, inv_j)
-                if progress is not None and t >= 0 and t - last_progress >= 0.5:
-                    progress(t)
-                    last_progress = t
-            ext = dist.sample(t) if t >= 0.0 else zero_ext
-            state, plant_out = plant.step(state, cmd, ext, h)
-            # Sensors see the truth after every physics step (each on its own sample grid);
-            # what they release is handed to the EKF at the next control step.
-            pending.extend(sensors.poll(t + h, state, plant_out))
+        while sim.step_index < n_total:
+            t = sim.time_s
+            estimate: StateEstimate | None
+            if use_ekf:
+                for s in pending:
+                    if isinstance(s, AttitudeSample):
+                        last_att = s
+                    elif isinstance(s, PositionSample):
+                        last_pos = s
+                if ekf_state is None and last_att is not None and last_pos is not None:
+                    ekf_state = ekf_init(scenario.ekf, last_att, last_pos)
+                    pending = [s for s in pending if s.time_s > ekf_state.time_s]
+                estimate = None
+                if ekf_state is not None:
+                    ekf_state, estimate = ekf_step(ekf_state, pending, t, scenario.ekf)
+            else:
+                estimate = _truth_estimate(t, sim.state)
+            if estimate is not None:
+                ref = traj.sample(t) if t >= 0.0 else _held(ref0)
+                if ctrl_state is None:
+                    ctrl_state = ctrl.init(estimate)
+                ctrl_state, out = ctrl.step(ctrl_state, estimate, ref, dt_c)
+                cmd = out.command
+                if t >= -1e-12:
+                    _log_row(log, t, sim.state, ref, estimate, out, sim.output, sim.ext, m,
+                             inv_j)
+            if progress is not None and t >= 0 and t - last_progress >= 0.5:
+                progress(t)
+                last_progress = t
+            # The command is held over the control interval; the sensors' releases go to
+            # the EKF at the next control step.
+            pending = sim.advance(cmd, every)
     finally:
         log.close()
     if progress is not None:

@@ -80,8 +80,8 @@ def main() -> None:
             m = run_inproc(dataclasses.replace(sc, ndob=g), "ndob").metrics
             w(f"| {kp:g} | {label} | {m.max_pos_error_m:.4f} | {m.rms_pos_error_m:.4f} | "
               f"{m.max_att_error_rad:.4f} |\n")
-    w("\n## Ultimate bounds implied by the default gains (docs/theory.md §4)\n\n```\n")
-    w(paper_bounds_table() + "\n```\n\n")
+    w("\n## Ultimate bounds implied by the `paper` gains (docs/theory.md §4)\n\n```\n")
+    w(paper_bounds_table(sc.ndob) + "\n```\n\n")
     w(f"(tools/results.py took {time.perf_counter() - t0:.0f} s.)\n")
     text = out.getvalue()
     notes = ROOT / "docs" / "results_notes.md"

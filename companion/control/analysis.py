@@ -17,9 +17,13 @@ Two bounds on limsup |z1| for |ḋ| ≤ d1 (docs/theory.md):
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import signal
+
+if TYPE_CHECKING:
+    from companion.control.ndob import NdobGains
 
 
 def error_matrix(k_a: float, k_b: float, k_o: float) -> np.ndarray:
@@ -71,11 +75,12 @@ def step_peak(k_a: float, k_b: float, k_o: float, step: float) -> float:
     return float(np.max(np.abs(y)))
 
 
-def paper_bounds_table() -> str:
-    """The bounds of docs/theory.md §4 for the default NDOB gains and the `paper` profile."""
+def paper_bounds_table(gains: NdobGains | None = None) -> str:
+    """The bounds of docs/theory.md §4 for ``gains`` (default: the code's defaults) and the
+    `paper` disturbance profile (reading 1, noise σ = 0.05)."""
     from companion.control.ndob import NdobGains
 
-    g = NdobGains()
+    g = NdobGains() if gains is None else gains
     pi = math.pi
     ddp = np.array([0.06 * pi + 0.4 * pi, 0.05 * pi + 0.5 * pi, 0.07 * pi + 0.3 * pi])
     dde = np.array([0.05 * pi + 0.4 * pi, 0.03 * pi + 0.4 * pi, 0.05 * pi + 0.3 * pi])
@@ -101,4 +106,11 @@ def an_row(k_a: float, k_b: float, k_o: float, d1: float) -> tuple[float, float,
 
 
 if __name__ == "__main__":
-    print(paper_bounds_table())
+    import sys
+
+    if len(sys.argv) > 1:  # a scenario name or file: use its NDOB gains
+        from sitl_plant.scenario import load_scenario
+
+        print(paper_bounds_table(load_scenario(sys.argv[1]).ndob))
+    else:
+        print(paper_bounds_table())
