@@ -1,0 +1,466 @@
+"""MAVLink framing over a :class:`~mavlink_bridge.transport.Transport`, with pymavlink.
+
+:class:`MavConnection` encodes with one pymavlink ``MAVLink`` object (its sequence number,
+``srcSystem``/``srcComponent`` and signing state) and decodes every frame with that object's
+``decode``. Meaning (heartbeats, commands, missions) is for the layers above.
+
+Framing. pymavlink's stream parser (``parse_char``) keeps one buffer per ``MAVLink`` object
+and, on a bad CRC, throws away the whole candidate frame — so a truncated frame swallows the
+start of the valid frame behind it, and its unknown-id frames are accepted without any
+check. Here each peer has its own buffer (two peers' streams are never interleaved), candidate
+frames are delimited from the three header bytes pymavlink reads too (magic, payload length,
+signed flag) and handed to ``MAVLink.decode``, which checks length, CRC (with CRC_EXTRA) and
+signature and unpacks the payload. After a rejected candidate the parser resynchronises on
+the first magic byte inside it at which a valid frame starts; if there is none, the
+candidate was one whole corrupted frame and is skipped as such. So every valid frame after
+noise, a truncated frame or a CRC error is recovered, and each injected fault is counted once.
+A frame with an id the dialect lacks carries no checkable CRC: it is accepted as
+``UNKNOWN_<id>`` only when the next byte is a magic byte (or the data ends) and no valid frame
+starts inside it, and delivered only with ``accept_unknown=True`` (a router forwards them).
+
+Datagram transports (UDP, memory) carry whole frames: a frame cut by the end of a datagram is
+counted as truncated, never completed from the next datagram. Stream transports (TCP,
+serial) keep the incomplete tail for the next read.
+
+Signing is not implemented yet but not precluded: ``connection.mav.signing`` is pymavlink's
+``MAVLinkSigning``; with a ``secret_key`` set, outgoing frames are signed by ``pack`` and
+``decode`` rejects bad signatures (counted in ``stats.signature_errors``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
+
+from pymavlink.dialects.v20 import common as _common
+
+from companion.params import ConfigError
+from mavlink_bridge.transport import Peer, Transport
+
+MavMessage = Any  # a pymavlink MAVLink_message of the connection's dialect
+
+_V1 = _common.PROTOCOL_MARKER_V1
+_V2 = _common.PROTOCOL_MARKER_V2
+_HEADER_V1 = _common.HEADER_LEN_V1
+_HEADER_V2 = _common.HEADER_LEN_V2
+_SIGNATURE_LEN = _common.MAVLINK_SIGNATURE_BLOCK_LEN
+_SIGNED = _common.MAVLINK_IFLAG_SIGNED
+_CRC_LEN = 2
+_REORDER_WINDOW = 128  # a sequence number up to this far behind the newest is "late", not new
+
+# reasons a candidate frame is rejected
+_BAD, _CRC, _SIGNATURE = 1, 2, 3
+
+
+@dataclass(frozen=True, slots=True)
+class ReceivedMessage:
+    """One decoded message: the pymavlink object, who sent it, when, and its exact bytes.
+
+    ``time_s`` is the connection clock (monotonic seconds) at the poll that received it;
+    ``raw`` is the whole frame as received (MAVLink 1 or 2, signature included), e.g. for a
+    router to forward untouched.
+    """
+
+    msg: MavMessage
+    peer: Peer
+    time_s: float
+    raw: bytes
+
+    @property
+    def name(self) -> str:
+        """Message name, e.g. ``"HEARTBEAT"`` (``"UNKNOWN_<id>"`` for unknown ids)."""
+        return self.msg.get_type()
+
+    @property
+    def system_id(self) -> int:
+        return self.msg.get_srcSystem()
+
+    @property
+    def component_id(self) -> int:
+        return self.msg.get_srcComponent()
+
+
+@dataclass(slots=True)
+class SourceStats:
+    """Sequence accounting for one (peer, system id, component id) source.
+
+    ``lost`` counts sequence numbers skipped, minus those that later arrived late
+    (``out_of_order``); ``duplicates`` are sequence numbers seen twice within the window.
+    """
+
+    received: int = 0
+    lost: int = 0
+    duplicates: int = 0
+    out_of_order: int = 0
+    last_seq: int = -1
+    _seen: int = 0  # bit k set: sequence number last_seq - k has been received
+
+    @property
+    def loss_ratio(self) -> float:
+        """lost / (received + lost), 0 before anything arrived."""
+        total = self.received + self.lost
+        return self.lost / total if total else 0.0
+
+    def update(self, seq: int) -> None:
+        self.received += 1
+        if self.last_seq < 0:
+            self.last_seq, self._seen = seq, 1
+            return
+        ahead = (seq - self.last_seq) & 0xFF
+        if ahead == 0:
+            self.duplicates += 1
+        elif ahead < 256 - _REORDER_WINDOW:
+            self.lost += ahead - 1
+            self._seen = ((self._seen << ahead) | 1) & ((1 << _REORDER_WINDOW) - 1)
+            self.last_seq = seq
+        else:
+            behind = 256 - ahead
+            bit = 1 << behind
+            if self._seen & bit:
+                self.duplicates += 1
+            else:
+                self._seen |= bit
+                self.out_of_order += 1
+                self.lost = max(self.lost - 1, 0)
+
+
+@dataclass(slots=True)
+class ConnectionStats:
+    """Live counters of one connection (mutated in place).
+
+    Every received byte ends up in a delivered frame, in ``bytes_discarded`` or (streams only)
+    in a peer's pending buffer. Each rejected candidate frame is one event in ``crc_errors``,
+    ``bad_frames`` (truncated, bad length or flags, or a false start in noise) or
+    ``signature_errors``; ``unknown_ids`` counts well-formed frames with an id the dialect
+    lacks (discarded unless ``accept_unknown``).
+    """
+
+    messages_in: Counter[str] = field(default_factory=Counter)
+    messages_out: Counter[str] = field(default_factory=Counter)
+    bytes_discarded: int = 0
+    bad_frames: int = 0
+    crc_errors: int = 0
+    signature_errors: int = 0
+    unknown_ids: int = 0
+    sources: dict[tuple[Peer, int, int], SourceStats] = field(default_factory=dict)
+
+    @property
+    def received(self) -> int:
+        """Messages delivered."""
+        return sum(self.messages_in.values())
+
+    @property
+    def sent(self) -> int:
+        return sum(self.messages_out.values())
+
+    def loss_ratio(self, system_id: int | None = None, component_id: int | None = None) -> float:
+        """Estimated loss over the sources matching the ids given (None = any)."""
+        lost = received = 0
+        for (_, sys_id, comp_id), src in self.sources.items():
+            if system_id is not None and sys_id != system_id:
+                continue
+            if component_id is not None and comp_id != component_id:
+                continue
+            lost += src.lost
+            received += src.received
+        return lost / (lost + received) if lost + received else 0.0
+
+
+def _check_dialect(dialect: ModuleType) -> None:
+    for name in ("MAVLink", "MAVError", "MAVLink_unknown"):
+        if not hasattr(dialect, name):
+            raise ConfigError(f"dialect {dialect.__name__}: not a pymavlink dialect (no {name})")
+    if getattr(dialect, "WIRE_PROTOCOL_VERSION", "") != "2.0":
+        raise ConfigError(
+            f"dialect {dialect.__name__}: needs a pymavlink.dialects.v20 module (MAVLink 2), "
+            f"got wire protocol {getattr(dialect, 'WIRE_PROTOCOL_VERSION', '?')}"
+        )
+
+
+def _check_id(name: str, value: int) -> None:
+    if not (isinstance(value, int) and 0 <= value <= 255):
+        raise ConfigError(f"MavConnection: {name} = {value!r} must be an integer in [0, 255]")
+
+
+def encode(
+    msg: MavMessage,
+    *,
+    system_id: int = 1,
+    component_id: int = 1,
+    seq: int = 0,
+    dialect: ModuleType = _common,
+    force_mavlink1: bool = False,
+) -> bytes:
+    """The wire bytes of ``msg`` packed by pymavlink with the given header (for tests, tools)."""
+    mav = dialect.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    mav.seq = seq & 0xFF
+    return bytes(msg.pack(mav, force_mavlink1=force_mavlink1))
+
+
+def _next_magic(buf: bytearray, start: int, stop: int) -> int:
+    """Index of the first MAVLink 1 or 2 start byte in buf[start:stop], else ``stop``."""
+    a = buf.find(_V2, start, stop)
+    b = buf.find(_V1, start, stop)
+    if a < 0:
+        return stop if b < 0 else b
+    return a if b < 0 or a < b else b
+
+
+def _frame_len(buf: bytearray, i: int, n: int) -> int | None:
+    """Length of the frame starting with a magic byte at ``i``, None while the header is short."""
+    if buf[i] == _V2:
+        if n - i < 3:
+            return None
+        sig = _SIGNATURE_LEN if buf[i + 2] & _SIGNED else 0
+        return _HEADER_V2 + buf[i + 1] + _CRC_LEN + sig
+    if n - i < 2:
+        return None
+    return _HEADER_V1 + buf[i + 1] + _CRC_LEN
+
+
+class MavConnection:
+    """MAVLink messages over a transport: encode and send, receive and decode.
+
+    ``system_id``/``component_id`` (0..255) go into every frame sent (PX4's autopilot is 1/1,
+    MAVSDK 245/190, QGroundControl 255/190). ``dialect`` is a ``pymavlink.dialects.v20``
+    module (``common`` by default; ``all`` or ``development`` for more ids). ``clock`` stamps
+    received messages (monotonic seconds). The sequence number is one counter for the link,
+    as in pymavlink: a peer reached with :meth:`send_to` only makes the others see a gap.
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        system_id: int,
+        component_id: int,
+        dialect: ModuleType = _common,
+        clock: Callable[[], float] = time.monotonic,
+        accept_unknown: bool = False,
+    ) -> None:
+        _check_dialect(dialect)
+        _check_id("system_id", system_id)
+        _check_id("component_id", component_id)
+        self.transport = transport
+        self.dialect = dialect
+        self.accept_unknown = accept_unknown
+        self.stats = ConnectionStats()
+        self._clock = clock
+        # file=None: pymavlink's MAVLink.send (which writes to it) is never used, only pack
+        self._mav = dialect.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._mav_error = dialect.MAVError
+        self._unknown = dialect.MAVLink_unknown
+        self._streams: dict[Peer, bytearray] = {}  # stream transports: pending bytes per peer
+
+    @property
+    def mav(self) -> Any:
+        """The pymavlink ``MAVLink`` object: ``*_encode`` factories, ``seq``, ``signing``."""
+        return self._mav
+
+    @property
+    def system_id(self) -> int:
+        return self._mav.srcSystem
+
+    @property
+    def component_id(self) -> int:
+        return self._mav.srcComponent
+
+    # -- sending -------------------------------------------------------------------------
+    def encode(self, msg: MavMessage, *, force_mavlink1: bool = False) -> bytes:
+        """Pack ``msg`` with this connection's ids and next sequence number (consumes it)."""
+        mav = self._mav
+        data = msg.pack(mav, force_mavlink1=force_mavlink1)
+        mav.seq = (mav.seq + 1) & 0xFF
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(data)
+        self.stats.messages_out[msg.get_type()] += 1
+        return data
+
+    def send(self, msg: MavMessage, *, force_mavlink1: bool = False) -> bytes:
+        """Encode ``msg`` and write it to every peer of the transport; return the frame."""
+        data = self.encode(msg, force_mavlink1=force_mavlink1)
+        self.transport.send(data)
+        return data
+
+    def send_to(self, msg: MavMessage, peer: Peer, *, force_mavlink1: bool = False) -> bytes:
+        """Encode ``msg`` and write it to one peer; return the frame."""
+        data = self.encode(msg, force_mavlink1=force_mavlink1)
+        self.transport.send_to(data, peer)
+        return data
+
+    # -- receiving -----------------------------------------------------------------------
+    def poll(self, timeout_s: float = 0.0) -> list[ReceivedMessage]:
+        """Read what the transport has (waiting up to ``timeout_s`` for it) and decode it.
+
+        Returns the valid messages in arrival order; everything else is counted in ``stats``.
+        """
+        chunks = self.transport.recv(timeout_s)
+        if not chunks:
+            return []
+        now = self._clock()
+        out: list[ReceivedMessage] = []
+        if self.transport.datagram:
+            for data, peer in chunks:
+                self._parse(bytearray(data), True, peer, now, out)
+            return out
+        streams = self._streams
+        for data, peer in chunks:
+            buf = streams.get(peer)
+            if buf is None:
+                buf = streams[peer] = bytearray(data)
+            else:
+                buf += data
+            used = self._parse(buf, False, peer, now, out)
+            del buf[:used]
+        if len(streams) > len(self.transport.peers):
+            self._forget_departed()
+        return out
+
+    def feed(self, data: bytes, peer: Peer = "feed", *, datagram: bool = True) -> list[
+        ReceivedMessage
+    ]:
+        """Decode ``data`` as if received from ``peer`` (tests, log replay); no transport I/O."""
+        out: list[ReceivedMessage] = []
+        now = self._clock()
+        if datagram:
+            self._parse(bytearray(data), True, peer, now, out)
+            return out
+        buf = self._streams.setdefault(peer, bytearray())
+        buf += data
+        used = self._parse(buf, False, peer, now, out)
+        del buf[:used]
+        return out
+
+    def pending_bytes(self) -> int:
+        """Bytes held in stream buffers waiting for the rest of a frame."""
+        return sum(len(b) for b in self._streams.values())
+
+    def _forget_departed(self) -> None:
+        live = set(self.transport.peers)
+        for peer in [p for p in self._streams if p not in live]:
+            self.stats.bytes_discarded += len(self._streams.pop(peer))
+
+    def _decode(self, buf: bytearray, i: int, flen: int) -> tuple[MavMessage | None, int]:
+        """(message, 0) if buf[i:i+flen] decodes, else (None, reason)."""
+        if buf[i] == _V2 and buf[i + 2] & ~_SIGNED:
+            return None, _BAD  # an incompatibility flag we do not implement
+        try:
+            return self._mav.decode(buf[i : i + flen]), 0
+        except self._mav_error as exc:
+            text = str(exc)
+            if "CRC" in text:
+                return None, _CRC
+            if "signature" in text:
+                return None, _SIGNATURE
+            return None, _BAD
+        except Exception:  # noqa: BLE001 - hostile bytes must never crash the link
+            return None, _BAD
+
+    def _resync(
+        self, buf: bytearray, lo: int, hi: int, n: int, final: bool
+    ) -> tuple[int, MavMessage | None, int]:
+        """First magic byte in buf[lo:hi] where a valid known frame (or, in a stream, a frame
+        still incomplete) starts: (index, decoded message or None, frame length); (-1, None, 0)
+        if there is none."""
+        unknown = self._unknown
+        p = _next_magic(buf, lo, hi)
+        while p < hi:
+            flen = _frame_len(buf, p, n)
+            if flen is None or p + flen > n:
+                if not final:
+                    return p, None, 0
+            else:
+                msg, _ = self._decode(buf, p, flen)
+                if msg is not None and not isinstance(msg, unknown):
+                    return p, msg, flen
+            p = _next_magic(buf, p + 1, hi)
+        return -1, None, 0
+
+    def _parse(
+        self, buf: bytearray, final: bool, peer: Peer, now: float, out: list[ReceivedMessage]
+    ) -> int:
+        """Decode the frames in ``buf`` into ``out``; return the number of bytes consumed.
+
+        ``final``: no more bytes will follow (a datagram), so an incomplete frame is bad.
+        """
+        stats = self.stats
+        unknown = self._unknown
+        n = len(buf)
+        i = 0
+        cached: tuple[int, MavMessage | None, int] = (-1, None, 0)  # from the last _resync
+        while i < n:
+            c = buf[i]
+            if c != _V2 and c != _V1:
+                j = _next_magic(buf, i + 1, n)
+                stats.bytes_discarded += j - i
+                i = j
+                continue
+            if cached[0] == i and cached[1] is not None:
+                msg, flen, reason = cached[1], cached[2], 0
+            else:
+                flen_or_none = _frame_len(buf, i, n)
+                if flen_or_none is None or i + flen_or_none > n:
+                    if not final:
+                        break  # wait for the rest of the frame
+                    msg, flen, reason = None, n - i, _BAD  # truncated by the datagram's end
+                else:
+                    flen = flen_or_none
+                    msg, reason = self._decode(buf, i, flen)
+            end = i + flen
+            inner: tuple[int, MavMessage | None, int] | None = None
+            if msg is not None and isinstance(msg, unknown):
+                # no CRC to check: believe it only if it ends where a frame could begin and
+                # no complete valid frame starts inside it
+                aligned = end == n or buf[end] == _V2 or buf[end] == _V1
+                inner = self._resync(buf, i + 1, end, n, True) if aligned else None
+                if aligned and inner is not None and inner[0] < 0:
+                    stats.unknown_ids += 1
+                    if not self.accept_unknown:
+                        stats.bytes_discarded += flen
+                        i = end
+                        continue
+                else:
+                    msg, reason = None, _BAD
+            if msg is not None:
+                self._deliver(msg, buf, i, end, peer, now, out)
+                i = end
+                continue
+            cached = inner if inner is not None else self._resync(buf, i + 1, end, n, final)
+            p = cached[0]
+            if p < 0:  # one whole corrupted frame
+                if reason == _CRC:
+                    stats.crc_errors += 1
+                elif reason == _SIGNATURE:
+                    stats.signature_errors += 1
+                else:
+                    stats.bad_frames += 1
+                stats.bytes_discarded += flen
+                i = end
+            else:  # a truncated frame or a false start: resume at the frame inside it
+                stats.bad_frames += 1
+                stats.bytes_discarded += p - i
+                i = p
+        return i
+
+    def _deliver(
+        self,
+        msg: MavMessage,
+        buf: bytearray,
+        i: int,
+        end: int,
+        peer: Peer,
+        now: float,
+        out: list[ReceivedMessage],
+    ) -> None:
+        header = msg.get_header()
+        key = (peer, header.srcSystem, header.srcComponent)
+        src = self.stats.sources.get(key)
+        if src is None:
+            src = self.stats.sources[key] = SourceStats()
+        src.update(header.seq)
+        self.stats.messages_in[msg.get_type()] += 1
+        out.append(ReceivedMessage(msg, peer, now, bytes(buf[i:end])))
