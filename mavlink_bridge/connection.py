@@ -97,7 +97,7 @@ class SourceStats:
     duplicates: int = 0
     out_of_order: int = 0
     last_seq: int = -1
-    _seen: int = 0  # bit k set: sequence number last_seq - k has been received
+    _seen: int = field(default=0, repr=False)  # bit k: seq last_seq - k was received
 
     @property
     def loss_ratio(self) -> float:

@@ -36,10 +36,9 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("physics_hz = 1000.0", "physics_hz = 1100.0", r"integer multiple of control_hz"),
         ("physics_hz = 1000.0", "physics_hz = 50.0", r"physics_hz = 50.0: must be in \[500"),
         ("duration_s = 20.0", "duration_s = -1.0", r"\[scenario\]: duration_s = -1.0"),
-        ("[controller.ndob]", "[controller.ndob]\nk1 = -2.0", r"\[controller.ndob\]: k1 = -2.0: "
-         r"must be in \[0.1, 50\]"),
+        ("k1 = 7.203", "k1 = -2.0", r"\[controller.ndob\]: k1 = -2.0: must be in \[0.1, 50\]"),
         ("[controller.ndob]", "[controller.ndob]\nkk = 1.0", r"unknown key\(s\) kk"),
-        ("[controller.pid]", "[controller.pid]\nxy_p = \"fast\"", r"xy_p: expected a number"),
+        ("xy_p = 5.757", "xy_p = \"fast\"", r"xy_p: expected a number"),
         ('actuators = "rotors"', 'actuators = "magic"', r"\[vehicle\].actuators = 'magic'"),
         ('airframe = "octo_x"', 'airframe = "hexa_zz"', r"airframe 'hexa_zz' not found"),
         ('type = "helix"', 'type = "spiral"', r"\[trajectory\].type = 'spiral'"),
