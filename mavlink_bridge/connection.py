@@ -12,8 +12,13 @@ frames are delimited from the three header bytes pymavlink reads too (magic, pay
 signed flag) and handed to ``MAVLink.decode``, which checks length, CRC (with CRC_EXTRA) and
 signature and unpacks the payload. After a rejected candidate the parser resynchronises on
 the first magic byte inside it at which a valid frame starts; if there is none, the
-candidate was one whole corrupted frame and is skipped as such. So every valid frame after
-noise, a truncated frame or a CRC error is recovered, and each injected fault is counted once.
+candidate was one whole corrupted frame and is skipped as such (in a stream, the decision
+waits until every candidate inside it is complete: at most one frame length, 280 bytes).
+So every valid frame after noise, a truncated frame or a CRC error is recovered, and each
+injected fault is counted once. In a stream, an incomplete candidate with a complete valid
+frame inside it is taken for noise at once, so a false start never delays the frames behind
+it (the price: a frame whose payload embeds a whole valid frame, as a tunnel might, is lost).
+
 A frame with an id the dialect lacks carries no checkable CRC: it is accepted as
 ``UNKNOWN_<id>`` only when the next byte is a magic byte (or the data ends) and no valid frame
 starts inside it, and delivered only with ``accept_unknown=True`` (a router forwards them).
@@ -54,6 +59,8 @@ _REORDER_WINDOW = 128  # a sequence number up to this far behind the newest is "
 
 # reasons a candidate frame is rejected
 _BAD, _CRC, _SIGNATURE = 1, 2, 3
+# _resync results that are not an index
+_NONE, _WAIT = -1, -2
 
 
 @dataclass(frozen=True, slots=True)
@@ -363,35 +370,39 @@ class MavConnection:
     def _resync(
         self, buf: bytearray, lo: int, hi: int, n: int, final: bool
     ) -> tuple[int, MavMessage | None, int]:
-        """First magic byte in buf[lo:hi] where a valid known frame (or, in a stream, a frame
-        still incomplete) starts: (index, decoded message or None, frame length); (-1, None, 0)
-        if there is none."""
+        """Where to resume after a rejected candidate spanning buf[lo - 1:hi].
+
+        Returns (index, message, length) of the first magic byte in buf[lo:hi] at which a
+        valid known frame starts; else (_WAIT, None, 0) if, in a stream, some candidate there
+        is still incomplete (decide when it is complete); else (_NONE, None, 0).
+        """
         unknown = self._unknown
+        incomplete = False
         p = _next_magic(buf, lo, hi)
         while p < hi:
             flen = _frame_len(buf, p, n)
             if flen is None or p + flen > n:
-                if not final:
-                    return p, None, 0
+                incomplete = True
             else:
                 msg, _ = self._decode(buf, p, flen)
                 if msg is not None and not isinstance(msg, unknown):
                     return p, msg, flen
             p = _next_magic(buf, p + 1, hi)
-        return -1, None, 0
+        return (_WAIT if incomplete and not final else _NONE), None, 0
 
     def _parse(
         self, buf: bytearray, final: bool, peer: Peer, now: float, out: list[ReceivedMessage]
     ) -> int:
         """Decode the frames in ``buf`` into ``out``; return the number of bytes consumed.
 
-        ``final``: no more bytes will follow (a datagram), so an incomplete frame is bad.
+        ``final``: no more bytes will follow (a datagram), so an incomplete frame is bad;
+        otherwise (a stream) parsing stops where more bytes are needed to decide.
         """
         stats = self.stats
         unknown = self._unknown
         n = len(buf)
         i = 0
-        cached: tuple[int, MavMessage | None, int] = (-1, None, 0)  # from the last _resync
+        cached: tuple[int, MavMessage | None, int] = (_NONE, None, 0)  # from the last _resync
         while i < n:
             c = buf[i]
             if c != _V2 and c != _V1:
@@ -404,9 +415,18 @@ class MavConnection:
             else:
                 flen_or_none = _frame_len(buf, i, n)
                 if flen_or_none is None or i + flen_or_none > n:
-                    if not final:
-                        break  # wait for the rest of the frame
-                    msg, flen, reason = None, n - i, _BAD  # truncated by the datagram's end
+                    if final:
+                        msg, flen, reason = None, n - i, _BAD  # cut by the datagram's end
+                    else:
+                        # a complete valid frame inside means this start is noise: do not
+                        # hold that frame back until the false length has arrived
+                        cached = self._resync(buf, i + 1, n, n, True)
+                        if cached[0] < 0:
+                            break  # wait for the rest of the frame
+                        stats.bad_frames += 1
+                        stats.bytes_discarded += cached[0] - i
+                        i = cached[0]
+                        continue
                 else:
                     flen = flen_or_none
                     msg, reason = self._decode(buf, i, flen)
@@ -414,10 +434,13 @@ class MavConnection:
             inner: tuple[int, MavMessage | None, int] | None = None
             if msg is not None and isinstance(msg, unknown):
                 # no CRC to check: believe it only if it ends where a frame could begin and
-                # no complete valid frame starts inside it
-                aligned = end == n or buf[end] == _V2 or buf[end] == _V1
-                inner = self._resync(buf, i + 1, end, n, True) if aligned else None
-                if aligned and inner is not None and inner[0] < 0:
+                # no valid frame starts inside it
+                if end == n and not final:
+                    break  # the next byte decides
+                inner = self._resync(buf, i + 1, end, n, final)
+                if inner[0] == _WAIT:
+                    break
+                if inner[0] == _NONE and (end == n or buf[end] == _V2 or buf[end] == _V1):
                     stats.unknown_ids += 1
                     if not self.accept_unknown:
                         stats.bytes_discarded += flen
@@ -431,7 +454,9 @@ class MavConnection:
                 continue
             cached = inner if inner is not None else self._resync(buf, i + 1, end, n, final)
             p = cached[0]
-            if p < 0:  # one whole corrupted frame
+            if p == _WAIT:
+                break  # count this candidate once, when the bytes inside it are complete
+            if p == _NONE:  # one whole corrupted frame
                 if reason == _CRC:
                     stats.crc_errors += 1
                 elif reason == _SIGNATURE:
