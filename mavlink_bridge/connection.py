@@ -237,6 +237,7 @@ class MavConnection:
     module (``common`` by default; ``all`` or ``development`` for more ids). ``clock`` stamps
     received messages (monotonic seconds). The sequence number is one counter for the link,
     as in pymavlink: a peer reached with :meth:`send_to` only makes the others see a gap.
+    Not thread-safe: one loop owns a connection and its transport.
     """
 
     def __init__(
@@ -327,10 +328,13 @@ class MavConnection:
             self._forget_departed()
         return out
 
-    def feed(self, data: bytes, peer: Peer = "feed", *, datagram: bool = True) -> list[
-        ReceivedMessage
-    ]:
-        """Decode ``data`` as if received from ``peer`` (tests, log replay); no transport I/O."""
+    def feed(
+        self, data: bytes, peer: Peer = "feed", *, datagram: bool = True
+    ) -> list[ReceivedMessage]:
+        """Decode ``data`` as if received from ``peer`` (tests, log replay); no transport I/O.
+
+        ``datagram=False`` treats successive calls for one peer as a byte stream.
+        """
         out: list[ReceivedMessage] = []
         now = self._clock()
         if datagram:

@@ -1,0 +1,105 @@
+"""Telemetry stream scheduling per link, with PX4's default rates and SET_MESSAGE_INTERVAL.
+
+PX4 runs each MAVLink instance in a *mode* with its own default stream set; SITL's GCS link
+is "normal" (plus 50 Hz position/attitude in SITL), the API/offboard and companion links are
+"onboard". ``set_interval`` follows MAV_CMD_SET_MESSAGE_INTERVAL: −1 disables, 0 restores the
+default, > 0 sets the interval in µs. Times are simulation seconds (scaled by --speed in real
+time), never wall-clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+# MAVLink message ids (common.xml) used in the default sets.
+HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 24, 30, 31
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT, SERVO_OUTPUT_RAW, MISSION_CURRENT = 32, 33, 36, 42
+VFR_HUD, HIGHRES_IMU, TIMESYNC, ALTITUDE, BATTERY_STATUS = 74, 105, 111, 141, 147
+HOME_POSITION, EXTENDED_SYS_STATE, ACTUATOR_OUTPUT_STATUS = 242, 245, 375
+
+# Hz, per link mode (px4-emulation.md, "PX4 rates").
+DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
+    "normal": {
+        HEARTBEAT: 1.0, SYS_STATUS: 1.0, EXTENDED_SYS_STATE: 1.0, ATTITUDE: 15.0,
+        ATTITUDE_QUATERNION: 10.0, GLOBAL_POSITION_INT: 5.0, LOCAL_POSITION_NED: 1.0,
+        GPS_RAW_INT: 5.0, HOME_POSITION: 0.5, BATTERY_STATUS: 0.5, VFR_HUD: 4.0,
+        ALTITUDE: 1.0, MISSION_CURRENT: 1.0, SERVO_OUTPUT_RAW: 1.0,
+    },
+    "onboard": {
+        HEARTBEAT: 1.0, SYS_STATUS: 5.0, EXTENDED_SYS_STATE: 5.0, HIGHRES_IMU: 50.0,
+        ATTITUDE: 100.0, ATTITUDE_QUATERNION: 50.0, LOCAL_POSITION_NED: 30.0,
+        GLOBAL_POSITION_INT: 50.0, GPS_RAW_INT: 5.0, HOME_POSITION: 0.5, BATTERY_STATUS: 0.5,
+        VFR_HUD: 4.0, ALTITUDE: 1.0, MISSION_CURRENT: 1.0, SERVO_OUTPUT_RAW: 10.0,
+        ACTUATOR_OUTPUT_STATUS: 10.0,
+    },
+}
+# What SITL adds on its GCS link.
+SITL_GCS_EXTRA_HZ = {ATTITUDE: 50.0, LOCAL_POSITION_NED: 50.0, GLOBAL_POSITION_INT: 50.0}
+MAX_RATE_HZ = 1000.0
+
+
+@dataclass
+class StreamSchedule:
+    """Per-link schedule: message id → interval (s) and next due time. Mutable, owned by one
+    link of the plant process."""
+
+    mode: str
+    sitl_extras: bool = False
+    _interval_s: dict[int, float] = field(default_factory=dict)
+    _next_s: dict[int, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode not in DEFAULT_RATES_HZ:
+            raise ValueError(f"stream mode {self.mode!r}: must be one of "
+                             f"{sorted(DEFAULT_RATES_HZ)}")
+        for mid in self.defaults():
+            self._interval_s[mid] = 1.0 / self.defaults()[mid]
+
+    def defaults(self) -> dict[int, float]:
+        rates = dict(DEFAULT_RATES_HZ[self.mode])
+        if self.sitl_extras:
+            rates.update(SITL_GCS_EXTRA_HZ)
+        return rates
+
+    def interval_us(self, msg_id: int) -> int:
+        """Current interval as MESSAGE_INTERVAL reports it (−1 = off)."""
+        iv = self._interval_s.get(msg_id)
+        return -1 if iv is None else round(iv * 1e6)
+
+    def set_interval(self, msg_id: int, interval_us: float, now_s: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL semantics; raises ValueError on a non-finite or
+        below-minimum interval (the caller answers DENIED)."""
+        if not math.isfinite(interval_us):
+            raise ValueError("interval is not finite")
+        if interval_us == -1:
+            self._interval_s.pop(msg_id, None)
+            self._next_s.pop(msg_id, None)
+            return
+        if interval_us == 0:
+            rate = self.defaults().get(msg_id)
+            if rate is None:
+                self._interval_s.pop(msg_id, None)
+                self._next_s.pop(msg_id, None)
+                return
+            iv = 1.0 / rate
+        elif interval_us < 1e6 / MAX_RATE_HZ:
+            raise ValueError(f"interval {interval_us:g} µs is below {1e6 / MAX_RATE_HZ:g} µs")
+        else:
+            iv = interval_us * 1e-6
+        self._interval_s[msg_id] = iv
+        self._next_s[msg_id] = now_s
+
+    def due(self, now_s: float) -> list[int]:
+        """Message ids due at ``now_s``; each one's next time advances by its interval (no
+        burst catch-up after a pause)."""
+        out = []
+        for mid, iv in self._interval_s.items():
+            nxt = self._next_s.get(mid, now_s)
+            if now_s + 1e-9 >= nxt:
+                out.append(mid)
+                nxt += iv
+                if nxt <= now_s:
+                    nxt = now_s + iv
+                self._next_s[mid] = nxt
+        return out
