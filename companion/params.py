@@ -13,6 +13,7 @@ Construction always validates, so no object exists with an out-of-range value::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -104,6 +105,7 @@ class ParamGroup:
         return {s.name: getattr(self, s.field) for s in specs(type(self))}
 
 
+@functools.cache  # classes are immutable declarations: the answer never changes
 def specs(cls: type) -> tuple[ParamSpec, ...]:
     """The declared parameters of a ParamGroup dataclass, in field order."""
     out = []
