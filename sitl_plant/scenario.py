@@ -77,9 +77,17 @@ class Scenario:
     def control_dt_s(self) -> float:
         return self.control_every * self.physics_dt_s
 
-    def disturbance(self, seed: int | None = None, scale: float = 1.0) -> Disturbance:
-        """Build the disturbance models for ``seed`` (default: the scenario's)."""
+    def disturbance(self, seed: int | None = None, scale: float = 1.0,
+                    types: frozenset[str] | None = None) -> Disturbance:
+        """Build the disturbance models for ``seed`` (default: the scenario's); ``types``
+        keeps only tables of those types (each model keeps its own seed either way)."""
         tables = [dict(t) for t in self.disturbance_tables]
+        if types is not None:
+            # A disabled model is scaled to zero rather than dropped, so the others keep
+            # the random streams they would have had (seeds follow the table index).
+            for t in tables:
+                if t.get("type") not in types:
+                    t["scale"] = 0.0
         if scale != 1.0:
             for t in tables:
                 t["scale"] = float(t.get("scale", 1.0)) * scale

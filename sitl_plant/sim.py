@@ -8,12 +8,27 @@ caller decides when to step (lockstep) or paces it against a clock (real time).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from companion.params import ParamGroup, param
 from companion.types import ActuatorCommand, Measurement
 from sitl_plant.physics import ExternalInputs, Plant, PlantOutput, RigidBodyState
 from sitl_plant.scenario import Scenario
 from sitl_plant.sensors import SensorSuite
+
+
+@dataclass(frozen=True)
+class SimSwitches(ParamGroup):
+    """The scenario's disturbance switches, exposed as parameters of the plant."""
+
+    wind: int = param("SIM_WIND_EN", 1, 0, 1, "", "wind model on (1) or off (0)", is_int=True)
+    jet: int = param("SIM_JET_EN", 1, 0, 1, "", "water-jet reaction on (1) or off (0)",
+                     is_int=True)
+    paper: int = param("SIM_PAPER_EN", 1, 0, 1, "", "paper d_p/d_eta profile on (1) or off",
+                       is_int=True)
+    scale: float = param("SIM_DIST_SCALE", 1.0, 0.0, 10.0, "", "scales every disturbance")
 
 
 class Simulation:
@@ -51,6 +66,17 @@ class Simulation:
         self.output: PlantOutput | None = None
         self.ext: ExternalInputs = ExternalInputs.zero()
         self._zero = ExternalInputs.zero()
+        self._scale = disturbance_scale
+        self.switches = SimSwitches()
+
+    def set_switches(self, switches: SimSwitches) -> None:
+        """Apply the disturbance switches from now on (models rebuilt with the same seeds,
+        so turning one back on resumes its own noise sequence)."""
+        types = frozenset(k for k, on in (("wind", switches.wind), ("jet", switches.jet),
+                                          ("paper", switches.paper)) if on)
+        self.disturbance = self.scenario.disturbance(
+            seed=self.seed, scale=self._scale * switches.scale, types=types)
+        self.switches = switches
 
     @property
     def time_s(self) -> float:

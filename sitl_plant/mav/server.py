@@ -1,0 +1,321 @@
+"""MAVLink meaning for the emulated PX4 autopilot: commands, offboard setpoints, protocol
+servers and telemetry, on any number of links (transport: mavlink_bridge).
+
+Dispatch only: every decision is the autopilot core's (sitl_plant/autopilot/core.py), which
+knows nothing of MAVLink; this module decodes, calls it, and encodes the answers the way PX4
+does (px4-emulation.md): one COMMAND_ACK per command addressed to the sender, NaN command
+params = defaults, UNSUPPORTED for anything unknown.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge.connection import MavConnection, ReceivedMessage
+from sitl_plant.autopilot import core
+from sitl_plant.autopilot.mission import MissionServer
+from sitl_plant.autopilot.modes import decode_main_sub
+from sitl_plant.autopilot.params import ParamServer
+from sitl_plant.mav import streams, telemetry
+
+M = mavlink2
+ACCEPTED, TEMP_REJECTED, DENIED = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_TEMPORARILY_REJECTED, \
+    M.MAV_RESULT_DENIED
+UNSUPPORTED, FAILED = M.MAV_RESULT_UNSUPPORTED, M.MAV_RESULT_FAILED
+FORCE_MAGIC = 21196.0
+
+
+@dataclass
+class Link:
+    """One MAVLink link of the plant: its connection and its telemetry schedule."""
+
+    name: str
+    conn: MavConnection
+    streams: streams.StreamSchedule
+    stats: dict[str, int] = field(default_factory=lambda: {"rejected": 0, "commands": 0})
+
+
+def _nan(x: float) -> bool:
+    return not math.isfinite(x)
+
+
+class AutopilotServer:
+    """Owns the autopilot state between control steps; links are polled by the process."""
+
+    def __init__(
+        self,
+        autopilot: Any,
+        state: Any,
+        links: list[Link],
+        params: ParamServer,
+        missions: MissionServer,
+        *,
+        system_id: int = 1,
+        component_id: int = 1,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.autopilot = autopilot
+        self.state = state
+        self.links = links
+        self.params = params
+        self.missions = missions
+        self.system_id = system_id
+        self.component_id = component_id
+        self._log = log or (lambda s: None)
+        self._mission_versions = {t: missions.version(t) for t in (0, 1, 2)}
+        self._last_mission_current: tuple[int, int, int] | None = None
+
+    # ------------------------------------------------------------------ incoming
+    def poll_links(self, now_s: float) -> None:
+        for link in self.links:
+            for rm in link.conn.poll(0.0):
+                try:
+                    self._dispatch(link, rm, now_s)
+                except Exception as exc:  # a bad message must never take the plant down
+                    link.stats["rejected"] += 1
+                    self._log(f"{link.name}: {rm.name} rejected: {exc!r}")
+
+    def _ours(self, msg: Any) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.system_id) and tc in (0, self.component_id, 190)
+
+    def _dispatch(self, link: Link, rm: ReceivedMessage, now_s: float) -> None:
+        msg = rm.msg
+        mtype = msg.get_type()
+        if mtype.startswith("PARAM_"):
+            res = self.params.process(msg, now_s)
+            self._send_pairs(link, rm, [(m, None) for m in res.messages])
+            if res.error:
+                self.statustext(M.MAV_SEVERITY_WARNING, res.error[:50])
+            if res.changed:
+                self.state = self.autopilot.with_params(self.state, self.params.table)
+            return
+        if mtype.startswith("MISSION_"):
+            res = self.missions.process(msg, now_s)
+            self._send_pairs(link, rm, res.out)
+            if res.error:
+                self.statustext(M.MAV_SEVERITY_WARNING, res.error[:50])
+            self._sync_missions(now_s)
+            return
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            if self._ours(msg):
+                link.stats["commands"] += 1
+                result, reason, extra = self._command(link, msg, mtype == "COMMAND_INT", now_s)
+                ack = M.MAVLink_command_ack_message(msg.command, result, 0, 0,
+                                                    rm.system_id, rm.component_id)
+                link.conn.send_to(ack, rm.peer)
+                for m in extra:
+                    link.conn.send_to(m, rm.peer)
+                if reason and result != ACCEPTED:
+                    self.statustext(M.MAV_SEVERITY_WARNING, reason[:50])
+            return
+        if mtype == "PING":
+            if msg.target_system == 0:  # a request: answer it, addressed to the sender
+                link.conn.send_to(M.MAVLink_ping_message(msg.time_usec, msg.seq, rm.system_id,
+                                                         rm.component_id), rm.peer)
+            return
+        if mtype == "TIMESYNC":
+            if msg.tc1 == 0:
+                link.conn.send_to(M.MAVLink_timesync_message(round(now_s * 1e9), msg.ts1),
+                                  rm.peer)
+            return
+        if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET",
+                     "SET_ACTUATOR_CONTROL_TARGET"):
+            if self._ours(msg):
+                target = _offboard_target(msg, self.state, self.autopilot)
+                if target is not None:
+                    try:
+                        self.state = self.autopilot.set_offboard(self.state, target, now_s)
+                    except ValueError as exc:
+                        link.stats["rejected"] += 1
+                        self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
+            return
+        # HEARTBEAT and everything else: nothing to do (routing is the bridge's job).
+
+    def _send_pairs(self, link: Link, rm: ReceivedMessage, pairs: list[tuple[Any, Any]]) -> None:
+        # Protocol answers go back to the transport peer the request came from.
+        for m, _partner in pairs:
+            link.conn.send_to(m, rm.peer)
+
+    def _sync_missions(self, now_s: float) -> None:
+        for t in (0, 1, 2):
+            v = self.missions.version(t)
+            if v != self._mission_versions[t]:
+                self._mission_versions[t] = v
+                self.state = self.autopilot.set_mission(self.state, self.missions.mission(t),
+                                                        now_s)
+        cur = self.missions.current_seq
+        if cur != core.current_seq(self.state):
+            self.state = self.autopilot.set_current(self.state, cur, now_s)
+
+    # ------------------------------------------------------------------ commands
+    def _command(self, link: Link, msg: Any, is_int: bool, now_s: float
+                 ) -> tuple[int, str, list[Any]]:
+        c = msg.command
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        ap, st = self.autopilot, self.state
+        if c == M.MAV_CMD_REQUEST_MESSAGE:
+            return self._request_message(link, int(p[0]) if not _nan(p[0]) else -1)
+        if c == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return ACCEPTED, "", [telemetry.autopilot_version(self.system_id)]
+        if c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if _nan(p[0]) or _nan(p[1]):
+                return DENIED, "message interval: NaN", []
+            try:
+                link.streams.set_interval(int(p[0]), p[1], now_s)
+            except ValueError as exc:
+                return DENIED, str(exc), []
+            return ACCEPTED, "", []
+        if c == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            mid = int(p[0]) if not _nan(p[0]) else -1
+            return ACCEPTED, "", [M.MAVLink_message_interval_message(
+                mid, link.streams.interval_us(mid))]
+        if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = p[1] == FORCE_MAGIC
+            if p[0] == 1.0:
+                self.state, r = ap.arm(st, force, now_s)
+            elif p[0] == 0.0:
+                self.state, r = ap.disarm(st, force, now_s)
+            else:
+                return DENIED, "arm: param1 must be 0 or 1", []
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_NAV_TAKEOFF:
+            z = msg.z if is_int else msg.param7  # AMSL altitude; NaN = MIS_TAKEOFF_ALT
+            self.state, r = ap.takeoff(st, None if _nan(z) else float(z), now_s)
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_NAV_LAND:
+            self.state, r = ap.land(st, now_s)
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self.state, r = ap.set_mode(st, core.FlightMode.AUTO_RTL, now_s)
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_DO_SET_MODE:
+            if _nan(p[0]) or _nan(p[1]):
+                return DENIED, "set mode: NaN", []
+            if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return UNSUPPORTED, "set mode: only custom (PX4) modes", []
+            try:
+                mode = decode_main_sub(int(p[1]), 0 if _nan(p[2]) else int(p[2]))
+            except ValueError as exc:
+                return UNSUPPORTED, str(exc), []
+            self.state, r = ap.set_mode(st, mode, now_s)
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_DO_REPOSITION:
+            if is_int:
+                lat = None if msg.x == 0 and msg.y == 0 else msg.x * 1e-7
+                lon = None if lat is None else msg.y * 1e-7
+                alt = None if _nan(msg.z) else float(msg.z)
+            else:
+                lat = None if _nan(msg.param5) else float(msg.param5)
+                lon = None if _nan(msg.param6) else float(msg.param6)
+                alt = None if _nan(msg.param7) else float(msg.param7)
+            yaw = None if _nan(p[3]) else float(p[3])
+            self.state, r = ap.reposition(st, lat, lon, alt, yaw, now_s)
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_DO_CHANGE_SPEED:
+            if _nan(p[1]) or p[1] < 0:
+                return DENIED, "change speed: bad speed", []
+            self.state, r = ap.change_speed(st, float(p[1]), now_s)
+            return r.result, r.reason, []
+        if c == M.MAV_CMD_MISSION_START:
+            first = 0 if _nan(p[0]) else int(p[0])
+            self.state, r = ap.mission_start(st, first, now_s)
+            return r.result, r.reason, []
+        return UNSUPPORTED, "", []
+
+    def _request_message(self, link: Link, mid: int) -> tuple[int, str, list[Any]]:
+        if mid == streams.AUTOPILOT_VERSION:
+            return ACCEPTED, "", [telemetry.autopilot_version(self.system_id)]
+        snap = self.autopilot.telemetry(self.state)
+        if mid == streams.HEARTBEAT:
+            return ACCEPTED, "", [telemetry.heartbeat(snap)]
+        m = telemetry.build(mid, snap)
+        if m is None:
+            return DENIED, f"message {mid} not available", []
+        return ACCEPTED, "", [m]
+
+    # ------------------------------------------------------------------ outgoing
+    def statustext(self, severity: int, text: str) -> None:
+        msg = M.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+        for link in self.links:
+            link.conn.send(msg)
+        self._log(f"STATUSTEXT {text}")
+
+    def publish(self, now_s: float, events: list[Any]) -> None:
+        """Events of the last control step, then whatever telemetry is due on each link."""
+        for ev in events:
+            self._event(ev)
+        for m in self.params.poll(now_s):
+            for link in self.links:
+                link.conn.send(m)
+        for m, _peer in self.missions.poll(now_s):
+            for link in self.links:
+                link.conn.send(m)
+        snap = self.autopilot.telemetry(self.state)
+        mc = (snap.mission_seq, snap.mission_total, snap.mission_state)
+        changed = mc != self._last_mission_current
+        self._last_mission_current = mc
+        for link in self.links:
+            due = link.streams.due(now_s)
+            if changed and streams.MISSION_CURRENT not in due:
+                due.append(streams.MISSION_CURRENT)
+            for mid in due:
+                m = telemetry.build(mid, snap)
+                if m is not None:
+                    link.conn.send(m)
+
+    def _event(self, ev: Any) -> None:
+        text = getattr(ev, "text", None)
+        if text is not None:
+            self.statustext(getattr(ev, "severity", M.MAV_SEVERITY_INFO), text)
+            return
+        seq = getattr(ev, "seq", None)
+        if type(ev).__name__ == "MissionItemReached" and seq is not None:
+            m = M.MAVLink_mission_item_reached_message(seq)
+            for link in self.links:
+                link.conn.send(m)
+
+
+def _offboard_target(msg: Any, state: Any, ap: Any) -> Any | None:
+    """Decode an offboard setpoint message into the core's target type (type_mask rules)."""
+    mtype = msg.get_type()
+    if mtype == "SET_POSITION_TARGET_LOCAL_NED":
+        tm = msg.type_mask
+        if msg.coordinate_frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_NED,
+                                        M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_LOCAL_OFFSET_NED):
+            raise ValueError(f"frame {msg.coordinate_frame} unsupported")
+        pos = None if tm & 0b111 == 0b111 else np.array([msg.x, msg.y, msg.z], float)
+        vel = None if tm & 0b111000 == 0b111000 else np.array([msg.vx, msg.vy, msg.vz], float)
+        acc = None if tm & 0b111000000 == 0b111000000 else np.array([msg.afx, msg.afy, msg.afz],
+                                                                       float)
+        yaw = None if tm & (1 << 10) else float(msg.yaw)
+        yaw_rate = None if tm & (1 << 11) else float(msg.yaw_rate)
+        if msg.coordinate_frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED):
+            psi = float(core.estimate_yaw(state))
+            c, s = math.cos(psi), math.sin(psi)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            vel = None if vel is None else rot @ vel
+            acc = None if acc is None else rot @ acc
+            if pos is not None:
+                pos = core.estimate_pos(state) + rot @ pos
+        return core.PositionTarget(pos, vel, acc, yaw, yaw_rate)
+    if mtype == "SET_ATTITUDE_TARGET":
+        tm = msg.type_mask
+        q = None if tm & (1 << 7) else np.array(msg.q, float)
+        rates = None if tm & 0b111 == 0b111 else np.array(
+            [msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], float)
+        if q is not None and tm & 0b111 == 0b111:
+            rates = None
+        return core.AttitudeTarget(q, rates if q is None else None, float(msg.thrust))
+    if mtype == "SET_ACTUATOR_CONTROL_TARGET":
+        if msg.group_mlx != 0:
+            raise ValueError("actuator control group must be 0 (the eight motors)")
+        return core.MotorTarget(np.array(msg.controls, float))
+    return None
