@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.params import ConfigError
+from companion.types import ImuSample
 from mavlink_bridge.connection import MavConnection
 from mavlink_bridge.transport import TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
@@ -54,7 +55,7 @@ class PlantProcess:
                  system_id: int = 1, log: Callable[[str], None] | None = None) -> None:
         from sitl_plant.autopilot.build import build_autopilot
         from sitl_plant.scenario import load_scenario
-        from sitl_plant.sim import Simulation
+        from sitl_plant.sim import SimSwitches, Simulation
 
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.scenario = load_scenario(scenario_name)
@@ -73,6 +74,7 @@ class PlantProcess:
             raise
         self.server = AutopilotServer(autopilot, state, opened, params, missions,
                                       system_id=system_id, log=self.log)
+        self.server.on_params = lambda table: self.sim.set_switches(table.group(SimSwitches))
         self.every = self.scenario.control_every
         self.pending: list = []
 
@@ -85,6 +87,9 @@ class PlantProcess:
         self.server.poll_links(t)
         srv = self.server
         srv.state, cmd, events = srv.autopilot.step(srv.state, self.pending, t)
+        for m in self.pending:
+            if isinstance(m, ImuSample):
+                srv.imu = m
         self.pending = self.sim.advance(cmd, self.every)
         srv.publish(t, events)
 

@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.types import ImuSample
 from mavlink_bridge.connection import MavConnection, ReceivedMessage
 from sitl_plant.autopilot import core
 from sitl_plant.autopilot.mission import MissionServer
-from sitl_plant.autopilot.modes import decode_main_sub
+from sitl_plant.autopilot.modes import FlightMode, decode_main_sub
 from sitl_plant.autopilot.params import ParamServer
 from sitl_plant.mav import streams, telemetry
 
@@ -70,6 +71,11 @@ class AutopilotServer:
         self._log = log or (lambda s: None)
         self._mission_versions = {t: missions.version(t) for t in (0, 1, 2)}
         self._last_mission_current: tuple[int, int, int] | None = None
+        self.imu: ImuSample | None = None  # latest raw IMU sample, for HIGHRES_IMU
+        self.on_params: Callable[[Any], None] | None = None  # plant-side parameter groups
+
+    def snapshot(self) -> telemetry.Snapshot:
+        return telemetry.Snapshot(self.autopilot.telemetry(self.state), self.imu)
 
     # ------------------------------------------------------------------ incoming
     def poll_links(self, now_s: float) -> None:
@@ -95,14 +101,17 @@ class AutopilotServer:
             if res.error:
                 self.statustext(M.MAV_SEVERITY_WARNING, res.error[:50])
             if res.changed:
-                self.state = self.autopilot.with_params(self.state, self.params.table)
+                self.autopilot = self.autopilot.with_groups(self.params.table.groups)
+                if self.on_params is not None:
+                    self.on_params(self.params.table)
             return
         if mtype.startswith("MISSION_"):
+            seq_before = self.missions.current_seq
             res = self.missions.process(msg, now_s)
             self._send_pairs(link, rm, res.out)
             if res.error:
                 self.statustext(M.MAV_SEVERITY_WARNING, res.error[:50])
-            self._sync_missions(now_s)
+            self._sync_missions(seq_before, now_s)
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             if self._ours(msg):
@@ -129,13 +138,13 @@ class AutopilotServer:
         if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET",
                      "SET_ACTUATOR_CONTROL_TARGET"):
             if self._ours(msg):
-                target = _offboard_target(msg, self.state, self.autopilot)
-                if target is not None:
-                    try:
-                        self.state = self.autopilot.set_offboard(self.state, target, now_s)
-                    except ValueError as exc:
-                        link.stats["rejected"] += 1
-                        self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
+                try:
+                    target = _offboard_target(msg, self.autopilot.telemetry(self.state))
+                    if target is not None:
+                        self.state = self.autopilot.set_offboard(self.state, target, t_s=now_s)
+                except ValueError as exc:
+                    link.stats["rejected"] += 1
+                    self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
             return
         # HEARTBEAT and everything else: nothing to do (routing is the bridge's job).
 
@@ -144,16 +153,26 @@ class AutopilotServer:
         for m, _partner in pairs:
             link.conn.send_to(m, rm.peer)
 
-    def _sync_missions(self, now_s: float) -> None:
-        for t in (0, 1, 2):
+    def _apply(self, result: tuple[Any, core.CommandResult]) -> core.CommandResult:
+        """Take the core's new state and publish the events the command caused."""
+        self.state, res = result
+        for ev in res.events:
+            self._event(ev)
+        return res
+
+    def _sync_missions(self, seq_before: int, now_s: float) -> None:
+        ap = self.autopilot
+        for t, setter in ((0, ap.set_mission), (1, ap.set_fence)):
             v = self.missions.version(t)
             if v != self._mission_versions[t]:
                 self._mission_versions[t] = v
-                self.state = self.autopilot.set_mission(self.state, self.missions.mission(t),
-                                                        now_s)
+                res = self._apply(setter(self.state, self.missions.mission(t), t_s=now_s))
+                if not res.accepted:
+                    self.statustext(M.MAV_SEVERITY_WARNING, res.reason[:50])
+        self._mission_versions[2] = self.missions.version(2)
         cur = self.missions.current_seq
-        if cur != core.current_seq(self.state):
-            self.state = self.autopilot.set_current(self.state, cur, now_s)
+        if cur != seq_before:
+            self._apply(ap.set_current(self.state, cur, t_s=now_s))
 
     # ------------------------------------------------------------------ commands
     def _command(self, link: Link, msg: Any, is_int: bool, now_s: float
@@ -177,25 +196,26 @@ class AutopilotServer:
             mid = int(p[0]) if not _nan(p[0]) else -1
             return ACCEPTED, "", [M.MAVLink_message_interval_message(
                 mid, link.streams.interval_us(mid))]
+        nan = float("nan")
         if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
             force = p[1] == FORCE_MAGIC
             if p[0] == 1.0:
-                self.state, r = ap.arm(st, force, now_s)
+                r = self._apply(ap.arm(st, force, t_s=now_s))
             elif p[0] == 0.0:
-                self.state, r = ap.disarm(st, force, now_s)
+                r = self._apply(ap.disarm(st, force, t_s=now_s))
             else:
                 return DENIED, "arm: param1 must be 0 or 1", []
-            return r.result, r.reason, []
+            return r.result, "", []
         if c == M.MAV_CMD_NAV_TAKEOFF:
             z = msg.z if is_int else msg.param7  # AMSL altitude; NaN = MIS_TAKEOFF_ALT
-            self.state, r = ap.takeoff(st, None if _nan(z) else float(z), now_s)
-            return r.result, r.reason, []
+            r = self._apply(ap.takeoff(st, nan if _nan(z) else float(z), t_s=now_s))
+            return r.result, "", []
         if c == M.MAV_CMD_NAV_LAND:
-            self.state, r = ap.land(st, now_s)
-            return r.result, r.reason, []
+            r = self._apply(ap.land(st, t_s=now_s))
+            return r.result, "", []
         if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            self.state, r = ap.set_mode(st, core.FlightMode.AUTO_RTL, now_s)
-            return r.result, r.reason, []
+            r = self._apply(ap.set_mode(st, FlightMode.AUTO_RTL, t_s=now_s))
+            return r.result, "", []
         if c == M.MAV_CMD_DO_SET_MODE:
             if _nan(p[0]) or _nan(p[1]):
                 return DENIED, "set mode: NaN", []
@@ -205,35 +225,34 @@ class AutopilotServer:
                 mode = decode_main_sub(int(p[1]), 0 if _nan(p[2]) else int(p[2]))
             except ValueError as exc:
                 return UNSUPPORTED, str(exc), []
-            self.state, r = ap.set_mode(st, mode, now_s)
-            return r.result, r.reason, []
+            r = self._apply(ap.set_mode(st, mode, t_s=now_s))
+            return r.result, "", []
         if c == M.MAV_CMD_DO_REPOSITION:
-            if is_int:
-                lat = None if msg.x == 0 and msg.y == 0 else msg.x * 1e-7
-                lon = None if lat is None else msg.y * 1e-7
-                alt = None if _nan(msg.z) else float(msg.z)
+            if is_int:  # lat/lon degE7 in x/y (0, 0 = keep), altitude AMSL in z
+                keep = msg.x == 0 and msg.y == 0
+                lat, lon = (nan, nan) if keep else (msg.x * 1e-7, msg.y * 1e-7)
+                alt = float(msg.z)
             else:
-                lat = None if _nan(msg.param5) else float(msg.param5)
-                lon = None if _nan(msg.param6) else float(msg.param6)
-                alt = None if _nan(msg.param7) else float(msg.param7)
-            yaw = None if _nan(p[3]) else float(p[3])
-            self.state, r = ap.reposition(st, lat, lon, alt, yaw, now_s)
-            return r.result, r.reason, []
+                lat, lon, alt = float(msg.param5), float(msg.param6), float(msg.param7)
+            r = self._apply(ap.reposition(st, lat, lon, alt, float(p[3]), float(p[0]),
+                                          t_s=now_s))
+            return r.result, "", []
         if c == M.MAV_CMD_DO_CHANGE_SPEED:
-            if _nan(p[1]) or p[1] < 0:
-                return DENIED, "change speed: bad speed", []
-            self.state, r = ap.change_speed(st, float(p[1]), now_s)
-            return r.result, r.reason, []
+            if _nan(p[1]):
+                return DENIED, "change speed: NaN speed", []
+            kind = 1 if _nan(p[0]) else int(p[0])
+            r = self._apply(ap.change_speed(st, float(p[1]), kind, t_s=now_s))
+            return r.result, "", []
         if c == M.MAV_CMD_MISSION_START:
-            first = 0 if _nan(p[0]) else int(p[0])
-            self.state, r = ap.mission_start(st, first, now_s)
-            return r.result, r.reason, []
+            first = None if _nan(p[0]) else int(p[0])
+            r = self._apply(ap.mission_start(st, first, t_s=now_s))
+            return r.result, "", []
         return UNSUPPORTED, "", []
 
     def _request_message(self, link: Link, mid: int) -> tuple[int, str, list[Any]]:
         if mid == streams.AUTOPILOT_VERSION:
             return ACCEPTED, "", [telemetry.autopilot_version(self.system_id)]
-        snap = self.autopilot.telemetry(self.state)
+        snap = self.snapshot()
         if mid == streams.HEARTBEAT:
             return ACCEPTED, "", [telemetry.heartbeat(snap)]
         m = telemetry.build(mid, snap)
@@ -258,7 +277,10 @@ class AutopilotServer:
         for m, _peer in self.missions.poll(now_s):
             for link in self.links:
                 link.conn.send(m)
-        snap = self.autopilot.telemetry(self.state)
+        snap = self.snapshot()
+        if snap.mission_total and 0 <= snap.mission_seq < snap.mission_total \
+                and snap.mission_seq != self.missions.current_seq:
+            self.missions.set_current_seq(snap.mission_seq)  # the executor advanced
         mc = (snap.mission_seq, snap.mission_total, snap.mission_state)
         changed = mc != self._last_mission_current
         self._last_mission_current = mc
@@ -272,18 +294,15 @@ class AutopilotServer:
                     link.conn.send(m)
 
     def _event(self, ev: Any) -> None:
-        text = getattr(ev, "text", None)
-        if text is not None:
-            self.statustext(getattr(ev, "severity", M.MAV_SEVERITY_INFO), text)
-            return
-        seq = getattr(ev, "seq", None)
-        if type(ev).__name__ == "MissionItemReached" and seq is not None:
-            m = M.MAVLink_mission_item_reached_message(seq)
+        if isinstance(ev, core.StatusText):
+            self.statustext(ev.severity, ev.text)
+        elif isinstance(ev, core.MissionItemReached):
+            m = M.MAVLink_mission_item_reached_message(ev.seq)
             for link in self.links:
                 link.conn.send(m)
 
 
-def _offboard_target(msg: Any, state: Any, ap: Any) -> Any | None:
+def _offboard_target(msg: Any, tel: Any) -> Any | None:
     """Decode an offboard setpoint message into the core's target type (type_mask rules)."""
     mtype = msg.get_type()
     if mtype == "SET_POSITION_TARGET_LOCAL_NED":
@@ -298,13 +317,13 @@ def _offboard_target(msg: Any, state: Any, ap: Any) -> Any | None:
         yaw = None if tm & (1 << 10) else float(msg.yaw)
         yaw_rate = None if tm & (1 << 11) else float(msg.yaw_rate)
         if msg.coordinate_frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED):
-            psi = float(core.estimate_yaw(state))
+            psi = float(tel.euler_rad[2])
             c, s = math.cos(psi), math.sin(psi)
             rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             vel = None if vel is None else rot @ vel
             acc = None if acc is None else rot @ acc
             if pos is not None:
-                pos = core.estimate_pos(state) + rot @ pos
+                pos = np.asarray(tel.pos_ned_m, float) + rot @ pos
         return core.PositionTarget(pos, vel, acc, yaw, yaw_rate)
     if mtype == "SET_ATTITUDE_TARGET":
         tm = msg.type_mask

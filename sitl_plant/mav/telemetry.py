@@ -7,10 +7,12 @@ Units follow common.xml (ms, µs, degE7, mm, cm/s, cdeg, mV, cA, ...); rounding 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.types import ImuSample
 from sitl_plant.mav import streams as ids
 
 MAV_TYPE_OCTOROTOR = mavlink2.MAV_TYPE_OCTOROTOR  # 14
@@ -47,6 +49,17 @@ SENSORS = (
 PREARM_CHECK = mavlink2.MAV_SYS_STATUS_PREARM_CHECK  # 0x10000000
 
 
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """The autopilot's Telemetry and the latest raw IMU sample (for HIGHRES_IMU)."""
+
+    tel: Any
+    imu: ImuSample | None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.tel, name)
+
+
 def _i(x: float, lo: int, hi: int) -> int:
     """Round and clamp into an integer field (non-finite → lo)."""
     if not math.isfinite(x):
@@ -55,11 +68,8 @@ def _i(x: float, lo: int, hi: int) -> int:
 
 
 def heartbeat(t: Any) -> Any:
-    base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    if t.armed:
-        base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     return mavlink2.MAVLink_heartbeat_message(
-        MAV_TYPE_OCTOROTOR, MAV_AUTOPILOT_PX4, base, t.custom_mode, t.system_status, 3)
+        MAV_TYPE_OCTOROTOR, MAV_AUTOPILOT_PX4, t.base_mode, t.custom_mode, t.system_status, 3)
 
 
 def autopilot_version(system_id: int) -> Any:
@@ -70,7 +80,9 @@ def autopilot_version(system_id: int) -> Any:
 
 
 def build(msg_id: int, t: Any) -> Any | None:
-    """The stream message ``msg_id`` from snapshot ``t`` (None if it has nothing to say)."""
+    """The stream message ``msg_id`` from snapshot ``t`` (None if it has nothing to say).
+
+    ``t`` is a :class:`Snapshot`: the autopilot core's Telemetry plus the last IMU sample."""
     fn = _BUILDERS.get(msg_id)
     return None if fn is None else fn(t)
 
@@ -84,7 +96,16 @@ def _us(t: Any) -> int:
 
 
 def _sys_status(t: Any) -> Any:
-    health = SENSORS if t.sensors_healthy else 0
+    health = SENSORS
+    for ok, bit in ((t.gyro_ok, mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO),
+                    (t.accel_ok, mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL),
+                    (t.mag_ok, mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG),
+                    (t.gps_ok, mavlink2.MAV_SYS_STATUS_SENSOR_GPS),
+                    (t.ekf_ok, mavlink2.MAV_SYS_STATUS_AHRS)):
+        if not ok:
+            health &= ~bit
+    if t.battery_warning >= 2:
+        health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
     present = SENSORS | PREARM_CHECK
     enabled = SENSORS | PREARM_CHECK
     if t.prearm_ok:
@@ -92,35 +113,35 @@ def _sys_status(t: Any) -> Any:
     return mavlink2.MAVLink_sys_status_message(
         present, enabled, health, 250,
         _i(t.battery_voltage_v * 1e3, 0, 65535), _i(t.battery_current_a * 100, -1, 32767),
-        _i(t.battery_remaining_pct, -1, 100), 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        _i(t.battery_remaining * 100, -1, 100), 0, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
 def _attitude(t: Any) -> Any:
-    e, w = t.estimate.euler_rad, t.estimate.omega_frd_rad_s
+    e, w = t.euler_rad, t.omega_frd_rad_s
     return mavlink2.MAVLink_attitude_message(_ms(t), float(e[0]), float(e[1]), float(e[2]),
                                              float(w[0]), float(w[1]), float(w[2]))
 
 
 def _attitude_quaternion(t: Any) -> Any:
-    q, w = t.q_wxyz, t.estimate.omega_frd_rad_s
+    q, w = t.q_wxyz, t.omega_frd_rad_s
     return mavlink2.MAVLink_attitude_quaternion_message(
         _ms(t), float(q[0]), float(q[1]), float(q[2]), float(q[3]),
         float(w[0]), float(w[1]), float(w[2]), [0.0, 0.0, 0.0, 0.0])
 
 
 def _local_position(t: Any) -> Any:
-    p, v = t.estimate.pos_ned_m, t.estimate.vel_ned_m_s
+    p, v = t.pos_ned_m, t.vel_ned_m_s
     return mavlink2.MAVLink_local_position_ned_message(
         _ms(t), float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2]))
 
 
 def _heading_cdeg(t: Any) -> int:
-    return _i(math.degrees(float(t.estimate.euler_rad[2])) % 360.0 * 100, 0, 35999)
+    return _i(math.degrees(float(t.euler_rad[2])) % 360.0 * 100, 0, 35999)
 
 
 def _global_position(t: Any) -> Any:
-    g, v = t.position, t.estimate.vel_ned_m_s
-    rel = t.position.alt_amsl_m - t.home.alt_amsl_m
+    g, v = t.position, t.vel_ned_m_s
+    rel = t.relative_alt_m
     return mavlink2.MAVLink_global_position_int_message(
         _ms(t), g.lat_e7, g.lon_e7, _i(g.alt_amsl_m * 1e3, -2**31, 2**31 - 1),
         _i(rel * 1e3, -2**31, 2**31 - 1), _i(v[0] * 100, -32768, 32767),
@@ -128,7 +149,7 @@ def _global_position(t: Any) -> Any:
 
 
 def _gps_raw(t: Any) -> Any:
-    g, v = t.position, t.estimate.vel_ned_m_s
+    g, v = t.position, t.vel_ned_m_s
     speed = math.hypot(float(v[0]), float(v[1]))
     cog = math.degrees(math.atan2(float(v[1]), float(v[0]))) % 360.0 if speed > 0.2 else 0.0
     return mavlink2.MAVLink_gps_raw_int_message(
@@ -137,9 +158,12 @@ def _gps_raw(t: Any) -> Any:
 
 
 def _highres_imu(t: Any) -> Any:
-    a, g = t.accel_frd_m_s2, t.gyro_frd_rad_s
+    if t.imu is None:
+        return None  # no IMU sample yet
+    a, g = t.imu.accel_frd_m_s2, t.imu.gyro_frd_rad_s
     return mavlink2.MAVLink_highres_imu_message(
-        _us(t), float(a[0]), float(a[1]), float(a[2]), float(g[0]), float(g[1]), float(g[2]),
+        round(t.imu.time_s * 1e6) & (2**64 - 1), float(a[0]), float(a[1]), float(a[2]),
+        float(g[0]), float(g[1]), float(g[2]),
         0.21, 0.0, 0.43, 1013.25, 0.0, float(t.position.alt_amsl_m), 20.0,
         0b111111 | (1 << 9) | (1 << 11) | (1 << 12), 0)
 
@@ -157,21 +181,23 @@ def home_position(t: Any) -> Any:
 
 
 def _battery(t: Any) -> Any:
-    cells = max(1, int(t.battery_cells))
-    mv = _i(t.battery_voltage_v * 1e3 / cells, 0, 65534)
-    voltages = [mv] * cells + [65535] * (10 - cells)
+    # Cell voltages unknown: the total in cell 0, the rest UINT16_MAX (common.xml).
+    voltages = [_i(t.battery_voltage_v * 1e3, 0, 65534)] + [65535] * 9
+    charge = (mavlink2.MAV_BATTERY_CHARGE_STATE_OK, mavlink2.MAV_BATTERY_CHARGE_STATE_LOW,
+              mavlink2.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+              mavlink2.MAV_BATTERY_CHARGE_STATE_EMERGENCY)[max(0, min(3, t.battery_warning))]
     return mavlink2.MAVLink_battery_status_message(
         0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LIPO, 2500,
-        voltages[:10], _i(t.battery_current_a * 100, -1, 32767),
-        _i(t.battery_consumed_mah, -1, 2**31 - 1), -1, _i(t.battery_remaining_pct, -1, 100), 0,
-        mavlink2.MAV_BATTERY_CHARGE_STATE_OK, [0, 0, 0, 0], 0, 0)
+        voltages, _i(t.battery_current_a * 100, -1, 32767),
+        _i(t.battery_consumed_mah, -1, 2**31 - 1), -1, _i(t.battery_remaining * 100, -1, 100),
+        0, charge, [0, 0, 0, 0], 0, 0)
 
 
 def _vfr_hud(t: Any) -> Any:
-    v = t.estimate.vel_ned_m_s
+    v = t.vel_ned_m_s
     gs = math.hypot(float(v[0]), float(v[1]))
     return mavlink2.MAVLink_vfr_hud_message(
-        gs, gs, _heading_cdeg(t) // 100, _i(t.throttle_norm * 100, 0, 100),
+        gs, gs, _heading_cdeg(t) // 100, _i(t.throttle * 100, 0, 100),
         float(t.position.alt_amsl_m), float(-v[2]))
 
 
@@ -179,7 +205,7 @@ def _altitude(t: Any) -> Any:
     amsl = float(t.position.alt_amsl_m)
     rel = amsl - t.home.alt_amsl_m
     return mavlink2.MAVLink_altitude_message(
-        _us(t), amsl, amsl, float(-t.estimate.pos_ned_m[2]), rel, float("nan"), float("nan"))
+        _us(t), amsl, amsl, float(-t.pos_ned_m[2]), rel, float("nan"), float("nan"))
 
 
 def _mission_current(t: Any) -> Any:
@@ -188,13 +214,13 @@ def _mission_current(t: Any) -> Any:
 
 
 def _servo_output(t: Any) -> Any:
-    pwm = [_i(1000 + 1000 * float(c), 1000, 2000) for c in t.rotor_cmd_norm[:8]]
+    pwm = [_i(1000 + 1000 * float(c), 1000, 2000) for c in t.rotor_controls[:8]]
     pwm += [0] * (16 - len(pwm))
     return mavlink2.MAVLink_servo_output_raw_message(_us(t) & 0xFFFFFFFF, 0, *pwm)
 
 
 def _actuator_output(t: Any) -> Any:
-    vals = [float(c) for c in t.rotor_cmd_norm[:8]]
+    vals = [float(c) for c in t.rotor_controls[:8]]
     return mavlink2.MAVLink_actuator_output_status_message(
         _us(t), (1 << len(vals)) - 1, vals + [0.0] * (32 - len(vals)))
 
