@@ -12,23 +12,65 @@ from __future__ import annotations
 import argparse
 import select
 import signal
+import struct
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from companion.params import ConfigError
 from companion.types import ImuSample
 from mavlink_bridge.connection import MavConnection
-from mavlink_bridge.transport import TransportError, open_transport
+from mavlink_bridge.transport import Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
 from sitl_plant.autopilot.geo import GeoPoint
 from sitl_plant.mav import streams
 from sitl_plant.mav.server import AutopilotServer, Link
 
 PX4_HOME = (47.397742, 8.545594, 488.0)
+
+
+class TlogWriter:
+    """Telemetry log in MAVProxy's .tlog format, written as it goes (flushed every write
+    batch): readable by pymavlink's mavlogdump and MAVExplorer up to the moment of a crash."""
+
+    def __init__(self, path: str, clock: Callable[[], float]) -> None:
+        self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._clock = clock
+
+    def attach(self, conn: MavConnection) -> None:
+        """Record what ``conn`` sends and receives (wraps its send and poll)."""
+        send_to, send, poll = conn.send_to, conn.send, conn.poll
+
+        def _send(msg: Any, **kw: Any) -> bytes:
+            data = send(msg, **kw)
+            self.write(data)
+            return data
+
+        def _send_to(msg: Any, peer: Any, **kw: Any) -> bytes:
+            data = send_to(msg, peer, **kw)
+            self.write(data)
+            return data
+
+        def _poll(timeout_s: float = 0.0) -> list:
+            out = poll(timeout_s)
+            for rm in out:
+                self.write(rm.raw)
+            return out
+
+        conn.send, conn.send_to, conn.poll = _send, _send_to, _poll  # type: ignore[method-assign]
+
+    def write(self, frame: bytes) -> None:
+        self._fh.write(struct.pack(">Q", round(self._clock() * 1e6) & (2**64 - 1)) + frame)
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
 
 
 @dataclass(frozen=True)
@@ -52,7 +94,12 @@ class PlantProcess:
     """The plant process's state: simulation, autopilot and links (built fully configured)."""
 
     def __init__(self, scenario_name: str, links: list[LinkSpec], *, home: GeoPoint,
-                 system_id: int = 1, log: Callable[[str], None] | None = None) -> None:
+                 system_id: int = 1, log: Callable[[str], None] | None = None,
+                 transports: dict[str, Transport] | None = None,
+                 tlog_path: str | None = None) -> None:
+        """``transports`` (by link name) replaces opening the links' URLs — e.g. in-memory
+        transports in tests. ``tlog_path`` records every frame sent and received (tlog
+        format: 8-byte big-endian µs timestamp of simulation time, then the frame)."""
         from sitl_plant.autopilot.build import build_autopilot
         from sitl_plant.scenario import load_scenario
         from sitl_plant.sim import SimSwitches, Simulation
@@ -64,8 +111,12 @@ class PlantProcess:
         opened: list[Link] = []
         try:
             for spec in links:
-                transport = open_transport(parse_endpoint(spec.url))
-                conn = MavConnection(transport, system_id=system_id, component_id=1)
+                if transports is not None and spec.name in transports:
+                    transport = transports[spec.name]
+                else:
+                    transport = open_transport(parse_endpoint(spec.url))
+                conn = MavConnection(transport, system_id=system_id, component_id=1,
+                                     clock=lambda: self.sim.time_s)
                 opened.append(Link(spec.name, conn, streams.StreamSchedule(spec.mode,
                                                                            spec.sitl_extras)))
         except BaseException:
@@ -77,6 +128,10 @@ class PlantProcess:
         self.server.on_params = lambda table: self.sim.set_switches(table.group(SimSwitches))
         self.every = self.scenario.control_every
         self.pending: list = []
+        self.tlog = TlogWriter(tlog_path, lambda: self.sim.time_s) if tlog_path else None
+        if self.tlog is not None:
+            for link in self.server.links:
+                self.tlog.attach(link.conn)
 
     @property
     def time_s(self) -> float:
@@ -92,6 +147,8 @@ class PlantProcess:
                 srv.imu = m
         self.pending = self.sim.advance(cmd, self.every)
         srv.publish(t, events)
+        if self.tlog is not None:
+            self.tlog.flush()
 
     def filenos(self) -> list[int]:
         out: list[int] = []
@@ -102,6 +159,8 @@ class PlantProcess:
     def close(self) -> None:
         for link in self.server.links:
             link.conn.transport.close()
+        if self.tlog is not None:
+            self.tlog.close()
 
     def run(self, *, speed: float, lockstep: bool, duration_s: float | None,
             stop: Callable[[], bool]) -> None:
@@ -152,6 +211,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="companion link, default %(default)s")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many sim s")
+    p.add_argument("--tlog", default=None, metavar="PATH", help="record all frames (.tlog)")
     return p
 
 
@@ -167,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
              for i, url in enumerate(args.gcs or [DEFAULT_LINKS[0].url])]
     links += [LinkSpec("api", args.api, "onboard"), LinkSpec("onboard", args.onboard, "onboard")]
     try:
-        proc = PlantProcess(args.scenario, links, home=args.home, system_id=args.sysid)
+        proc = PlantProcess(args.scenario, links, home=args.home, system_id=args.sysid,
+                            tlog_path=args.tlog)
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2

@@ -116,7 +116,12 @@ class AutopilotServer:
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             if self._ours(msg):
                 link.stats["commands"] += 1
-                result, reason, extra = self._command(link, msg, mtype == "COMMAND_INT", now_s)
+                try:
+                    result, reason, extra = self._command(link, msg, mtype == "COMMAND_INT",
+                                                          now_s)
+                except Exception as exc:  # a bug must still answer, never leave a sender hanging
+                    result, reason, extra = FAILED, f"command {msg.command} failed: {exc}", []
+                    self._log(f"{link.name}: command {msg.command} raised {exc!r}")
                 ack = M.MAVLink_command_ack_message(msg.command, result, 0, 0,
                                                     rm.system_id, rm.component_id)
                 link.conn.send_to(ack, rm.peer)
