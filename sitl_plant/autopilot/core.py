@@ -52,8 +52,10 @@ Behaviour (PX4 v1.14 where PX4 defines it; numbers are parameters):
   arrive faster than COM_OF_MIN_RATE; none for COM_OF_LOSS_T → COM_OBL_RC_ACT.
 * Failsafes: offboard loss; geofence (GF_MAX_HOR_DIST, GF_MAX_VER_DIST, fence polygons and
   circles) → GF_ACTION on the breach; battery low / critical / emergency → COM_LOW_BAT_ACT;
-  crash (|roll| > FD_FAIL_R or |pitch| > FD_FAIL_P for FD_FAIL_R_TTRI, or a vertical impact)
-  → disarm. Without RC the manual fallbacks (Position, Altitude, Stabilized) become Hold.
+  crash (|roll| > FD_FAIL_R or |pitch| > FD_FAIL_P for FD_FAIL_R_TTRI, or an impact: the
+  position stream's descent speed above FD_IMPACT_VZ dropping by FD_IMPACT_DV within
+  FD_IMPACT_T) → disarm. Without RC the manual fallbacks (Position, Altitude, Stabilized)
+  become Hold.
 * Land detector (estimate only): airborne once LNDMC_TKO_HGT above the ground it stood on;
   landed when thrust < min + LNDMC_LOW_T_THR (hover − min), |v_z| < LNDMC_Z_VEL_MAX,
   |v_xy| < LNDMC_XY_VEL_MAX and |ω| < LNDMC_ROT_MAX for LNDMC_TRIG_TIME. Disarmed = landed.
