@@ -1,0 +1,94 @@
+"""The `sitl-plant` process: lockstep determinism, speed factor, port in use, clean stop."""
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pymavlink import mavutil
+
+SCRIPT = str(Path(sys.executable).parent / "sitl-plant")
+
+
+def free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def links(ports: list[int]) -> list[str]:
+    return ["--gcs", f"udpout://127.0.0.1:{ports[0]}", "--api", f"udpout://127.0.0.1:{ports[1]}",
+            "--onboard", f"udpout://127.0.0.1:{ports[2]}"]
+
+
+def test_lockstep_runs_are_byte_identical_and_readable_by_pymavlink(tmp_path):
+    logs = []
+    for k in range(2):
+        tlog = tmp_path / f"run{k}.tlog"
+        res = subprocess.run([SCRIPT, "--lockstep", "--duration", "5", "--tlog", str(tlog),
+                              *links(free_udp_ports(3))], capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0, res.stderr
+        logs.append(tlog.read_bytes())
+    assert len(logs[0]) > 50_000 and logs[0] == logs[1]
+    mlog = mavutil.mavlink_connection(str(tmp_path / "run0.tlog"))
+    types: dict[str, int] = {}
+    while (m := mlog.recv_match()) is not None:
+        types[m.get_type()] = types.get(m.get_type(), 0) + 1
+    assert types["HEARTBEAT"] >= 3 * 5  # 1 Hz on each of the three links
+    assert types["ATTITUDE"] > 200
+
+
+def test_speed_factor_scales_wall_time():
+    t0 = time.monotonic()
+    res = subprocess.run([SCRIPT, "--speed", "4", "--duration", "4", *links(free_udp_ports(3))],
+                         capture_output=True, text=True, timeout=60)
+    wall = time.monotonic() - t0
+    assert res.returncode == 0, res.stderr
+    assert 0.9 < wall < 4.0  # 4 simulated s at 4×: ~1 s plus start-up
+
+
+def test_port_in_use_is_a_clear_error():
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    port = busy.getsockname()[1]
+    try:
+        p = free_udp_ports(2)
+        res = subprocess.run([SCRIPT, "--gcs", f"udpin://127.0.0.1:{port}",
+                              "--api", f"udpout://127.0.0.1:{p[0]}",
+                              "--onboard", f"udpout://127.0.0.1:{p[1]}", "--duration", "1"],
+                             capture_output=True, text=True, timeout=60)
+    finally:
+        busy.close()
+    assert res.returncode == 2
+    assert f"127.0.0.1:{port} already in use" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_sigint_stops_cleanly():
+    proc = subprocess.Popen([SCRIPT, *links(free_udp_ports(3))], stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped" in err and "Traceback" not in err
+
+
+def test_bad_arguments():
+    res = subprocess.run([SCRIPT, "--gcs", "udp://nowhere", "--duration", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "udp://nowhere" in res.stderr
+    res = subprocess.run([SCRIPT, "--scenario", "no_such", "--duration", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "no_such" in res.stderr
