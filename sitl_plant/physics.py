@@ -31,10 +31,10 @@ from typing import Literal
 
 import numpy as np
 
+from companion.airframe import Airframe
 from companion.geometry import GRAVITY_M_S2, euler_to_quat, quat_to_euler, quat_to_rotation
 from companion.params import ConfigError
 from companion.types import ActuatorCommand, WrenchCommand
-from sitl_plant.airframe import Airframe
 
 ActuatorModel = Literal["rotors", "ideal"]
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.airframe import allocator, motor_model, vehicle_model
 from companion.control.base import Controller, ControlOutput
 from companion.control.ndob import NdobController
 from companion.control.pid import PidController
@@ -31,7 +32,6 @@ from companion.types import (
     StateEstimate,
     TrajectoryPoint,
 )
-from sitl_plant.airframe import allocator, motor_model, vehicle_model
 from sitl_plant.logs import RunLog, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
 from sitl_plant.physics import ExternalInputs, RigidBodyState

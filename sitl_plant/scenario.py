@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion.airframe import Airframe, load_airframe
 from companion.control.ndob import NdobGains
 from companion.control.pid import PidGains
 from companion.estimation.ekf import EkfConfig
 from companion.params import ConfigError, ParamGroup, param
 from companion.trajectory import Helix, Hover, Line, Trajectory
-from sitl_plant.airframe import Airframe, load_airframe
 from sitl_plant.disturbances import Disturbance, build_disturbance
 from sitl_plant.sensors import SensorConfig, sensor_config_from_dict
 

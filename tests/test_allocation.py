@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion.airframe import load_airframe
 from companion.control.allocation import Allocator, MotorModel
-from sitl_plant.airframe import load_airframe
 
 AF = load_airframe("octo_x")
 ALLOC = Allocator(AF.effectiveness, AF.omega_min_rad_s, AF.omega_max_rad_s)

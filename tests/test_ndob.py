@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from companion.airframe import allocator, load_airframe, motor_model, vehicle_model
 from companion.control.ndob import (
     CommandFilter,
     NdobController,
@@ -19,7 +20,6 @@ from companion.control.ndob import (
 )
 from companion.geometry import GRAVITY_M_S2, euler_to_rotation
 from companion.types import StateEstimate, TrajectoryPoint
-from sitl_plant.airframe import allocator, load_airframe, motor_model, vehicle_model
 
 AF = load_airframe("octo_x")
 VEH = vehicle_model(AF)

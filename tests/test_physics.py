@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
+from companion.airframe import load_airframe
 from companion.geometry import GRAVITY_M_S2 as G
 from companion.geometry import euler_to_quat, quat_to_rotation
 from companion.params import ConfigError
 from companion.types import ActuatorCommand, WrenchCommand
-from sitl_plant.airframe import load_airframe
 from sitl_plant.physics import ExternalInputs, Plant, PlantOutput, RigidBodyState
 
 AF = load_airframe("octo_x")

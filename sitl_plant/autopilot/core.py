@@ -76,6 +76,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.airframe import Airframe, allocator, vehicle_model
 from companion.control.pid import (
     PidGains,
     PidState,
@@ -97,7 +98,6 @@ from companion.types import (
     TrajectoryPoint,
     WrenchCommand,
 )
-from sitl_plant.airframe import Airframe, allocator, vehicle_model
 from sitl_plant.autopilot.battery import (
     LEVEL_CRITICAL,
     LEVEL_EMERGENCY,

@@ -1,4 +1,9 @@
-"""Airframe description (geometry, rotors, mass properties) loaded from TOML files."""
+"""Airframe description (geometry, rotors, mass properties) loaded from TOML files.
+
+Shared by the companion (allocation needs the geometry and rotor limits of the real vehicle)
+and the plant (its physics); it lives in `companion` because the companion flies without the
+plant.
+"""
 
 from __future__ import annotations
 
