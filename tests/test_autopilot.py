@@ -427,12 +427,16 @@ def test_invalid_inputs_are_refused_and_change_nothing(hover: Flight):
     for tg in bad:
         with pytest.raises(ValueError):
             ap.set_offboard(st, tg, t_s=f.t)
-    # OFFBOARD without a setpoint stream (one setpoint is not a stream).
+    # OFFBOARD without setpoints, or with a stale one (PX4's offboardCheck: the last setpoint
+    # must be younger than COM_OF_LOSS_T; one fresh setpoint is enough, as MAVSDK relies on).
     st1, res = ap.set_mode(st, FlightMode.OFFBOARD, t_s=f.t)
     assert res.result == RESULT_TEMPORARILY_REJECTED and st1 is st
     one = ap.set_offboard(st, PositionTarget(pos_ned_m=(0, 0, -2.5)), t_s=f.t)
-    st1, res = ap.set_mode(one, FlightMode.OFFBOARD, t_s=f.t + 0.1)
+    stale = f.t + ap.params.of_loss_t_s + 0.1
+    st1, res = ap.set_mode(one, FlightMode.OFFBOARD, t_s=stale)
     assert res.result == RESULT_TEMPORARILY_REJECTED and st1 is one
+    _, res = ap.set_mode(one, FlightMode.OFFBOARD, t_s=f.t + 0.05)
+    assert res.result == RESULT_ACCEPTED
     st1, res = ap.disarm(st, t_s=f.t)
     assert res.result == RESULT_DENIED and st1 is st and st.armed
     st1, res = ap.set_mode(st, FlightMode.MANUAL, t_s=f.t)

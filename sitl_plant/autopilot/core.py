@@ -48,8 +48,9 @@ Behaviour (PX4 v1.14 where PX4 defines it; numbers are parameters):
   into the PID cascade directly, no smoothing, as PX4), :class:`AttitudeTarget` (attitude or
   body rates + normalised thrust ``T = thrust_norm · m g / MPC_THR_HOVER``, clipped to the
   vehicle's thrust range), :class:`MotorTarget` (``ω_i = ω_min + c_i (ω_max − ω_min)``, in the
-  airframe's rotor order, flown only in OFFBOARD). OFFBOARD is refused unless setpoints
-  arrive faster than COM_OF_MIN_RATE; none for COM_OF_LOSS_T → COM_OBL_RC_ACT.
+  airframe's rotor order, flown only in OFFBOARD). OFFBOARD is refused unless the last setpoint
+  is younger than COM_OF_LOSS_T (PX4's offboardCheck); none for COM_OF_LOSS_T while in
+  OFFBOARD → COM_OBL_RC_ACT.
 * Failsafes: offboard loss; geofence (GF_MAX_HOR_DIST, GF_MAX_VER_DIST, fence polygons and
   circles) → GF_ACTION on the breach; battery low / critical / emergency → COM_LOW_BAT_ACT;
   crash (|roll| > FD_FAIL_R or |pitch| > FD_FAIL_P for FD_FAIL_R_TTRI, or an impact: the
@@ -258,8 +259,6 @@ class FlightParams(ParamGroup):
                                  "ours: attitude/IMU samples older than this: unhealthy")
     arm_pos_std_m: float = param("COM_ARM_POS_STD", 1.0, 0.01, 100.0, "m",
                                  "ours: arming needs the horizontal position σ below this")
-    of_min_rate_hz: float = param("COM_OF_MIN_RATE", 2.0, 0.1, 100.0, "Hz",
-                                  "ours: OFFBOARD needs setpoints faster than this (PX4 2 Hz)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1412,9 +1411,10 @@ class Autopilot:
         return tg.acc_ned_m_s2 is not None and tg.acc_ned_m_s2[2] < -_OFFB_CLIMB_ACC_M_S2
 
     def _offboard_fresh(self, st: AutopilotState, t: float) -> bool:
-        period = 1.0 / self.flight.of_min_rate_hz
-        return (st.ob_target is not None and t - st.ob_last_s <= period
-                and st.ob_last_s - st.ob_prev_s <= period)
+        # PX4's offboardCheck: OFFBOARD is available while the last setpoint is younger than
+        # COM_OF_LOSS_T (one setpoint suffices; MAVSDK sends one, then DO_SET_MODE at once).
+        # The "> 2 Hz" of the docs is what keeps it fresh afterwards.
+        return st.ob_target is not None and t - st.ob_last_s <= self.params.of_loss_t_s
 
     # -- control -------------------------------------------------------------------------------
 
@@ -1621,8 +1621,8 @@ class Autopilot:
 
     def set_mode(self, state: AutopilotState, mode: FlightMode, *,
                  t_s: float) -> tuple[AutopilotState, CommandResult]:
-        """DO_SET_MODE. Unimplemented modes → DENIED; OFFBOARD without setpoints faster than
-        COM_OF_MIN_RATE and modes needing a position without one → TEMPORARILY_REJECTED;
+        """DO_SET_MODE. Unimplemented modes → DENIED; OFFBOARD without a setpoint younger than
+        COM_OF_LOSS_T and modes needing a position without one → TEMPORARILY_REJECTED;
         AUTO_MISSION without a mission → DENIED. The same mode again is accepted as is."""
         if not isinstance(mode, FlightMode):
             raise TypeError(f"set_mode: expected a FlightMode, got {mode!r}")
