@@ -312,8 +312,9 @@ def _offboard_target(msg: Any, tel: Any) -> Any | None:
     mtype = msg.get_type()
     if mtype == "SET_POSITION_TARGET_LOCAL_NED":
         tm = msg.type_mask
-        if msg.coordinate_frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_NED,
-                                        M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_LOCAL_OFFSET_NED):
+        body = (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD)
+        if msg.coordinate_frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED,
+                                        *body):
             raise ValueError(f"frame {msg.coordinate_frame} unsupported")
         pos = None if tm & 0b111 == 0b111 else np.array([msg.x, msg.y, msg.z], float)
         vel = None if tm & 0b111000 == 0b111000 else np.array([msg.vx, msg.vy, msg.vz], float)
@@ -321,7 +322,7 @@ def _offboard_target(msg: Any, tel: Any) -> Any | None:
                                                                        float)
         yaw = None if tm & (1 << 10) else float(msg.yaw)
         yaw_rate = None if tm & (1 << 11) else float(msg.yaw_rate)
-        if msg.coordinate_frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED):
+        if msg.coordinate_frame in body:  # as PX4: body axes rotated by the heading only
             psi = float(tel.euler_rad[2])
             c, s = math.cos(psi), math.sin(psi)
             rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
