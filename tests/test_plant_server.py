@@ -93,7 +93,13 @@ def test_home_position_on_request_and_message_interval(rig):
     rig.run(0.3)
     got = rig.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
     assert of(got, "COMMAND_ACK")[0].result == M.MAV_RESULT_ACCEPTED
-    assert abs(of(got, "HOME_POSITION")[0].latitude * 1e-7 - PX4_HOME[0]) < 1e-6
+    home = of(got, "HOME_POSITION")[0]
+    assert abs(home.latitude * 1e-7 - PX4_HOME[0]) < 1e-6
+    assert math.hypot(home.x, home.y) < 0.1  # home is where it stands, at the local origin
+    got = rig.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    origin = of(got, "GPS_GLOBAL_ORIGIN")[0]
+    assert (origin.latitude, origin.longitude) == (round(PX4_HOME[0] * 1e7),
+                                                   round(PX4_HOME[1] * 1e7))
     ack = of(rig.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIGHRES_IMU, 4000),
              "COMMAND_ACK")
     assert ack[0].result == M.MAV_RESULT_ACCEPTED

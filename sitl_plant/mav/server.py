@@ -258,6 +258,8 @@ class AutopilotServer:
         if mid == streams.AUTOPILOT_VERSION:
             return ACCEPTED, "", [telemetry.autopilot_version(self.system_id)]
         snap = self.snapshot()
+        if mid == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            return ACCEPTED, "", [telemetry.gps_global_origin(self.autopilot.origin, snap)]
         if mid == streams.HEARTBEAT:
             return ACCEPTED, "", [telemetry.heartbeat(snap)]
         m = telemetry.build(mid, snap)

@@ -174,10 +174,16 @@ def _extended_sys_state(t: Any) -> Any:
 
 
 def home_position(t: Any) -> Any:
-    h = t.home
+    h, x = t.home, t.home_ned_m  # home in the local frame too: x, y, z (m, NED)
     return mavlink2.MAVLink_home_position_message(
-        h.lat_e7, h.lon_e7, _i(h.alt_amsl_m * 1e3, -2**31, 2**31 - 1), 0.0, 0.0, 0.0,
-        [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(t))
+        h.lat_e7, h.lon_e7, _i(h.alt_amsl_m * 1e3, -2**31, 2**31 - 1),
+        float(x[0]), float(x[1]), float(x[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(t))
+
+
+def gps_global_origin(origin: Any, t: Any) -> Any:
+    """GPS_GLOBAL_ORIGIN: the geodetic position of the local NED frame's origin."""
+    return mavlink2.MAVLink_gps_global_origin_message(
+        origin.lat_e7, origin.lon_e7, _i(origin.alt_amsl_m * 1e3, -2**31, 2**31 - 1), _us(t))
 
 
 def _battery(t: Any) -> Any:
