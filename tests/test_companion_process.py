@@ -1,0 +1,133 @@
+"""The companion process: Companion against the real plant in process (lockstep, in-memory
+links, one simulation clock) in motor and attitude modes; the CLI against sitl-plant."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from companion.mavlink.offboard import Phase, SetpointKind
+from companion.mavlink.profile import Mode
+from companion.process import Companion, CompanionConfig, main
+from mavlink_bridge.transport import MemoryTransport
+from sitl_plant.autopilot.geo import GeoPoint
+from sitl_plant.mav.process import PX4_HOME, LinkSpec, PlantProcess
+
+PX4_HOLD = (4 << 16) | (3 << 24)
+PX4_OFFBOARD = 6 << 16
+DT = 0.004
+
+
+class Lockstep:
+    """Plant process + Companion over in-memory links, alternating control steps."""
+
+    def __init__(self, config: CompanionConfig) -> None:
+        self.k = 0
+        a, b = MemoryTransport.pair(clock=self.now)
+        self.proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
+                                 home=GeoPoint(*PX4_HOME), transports={"onboard": a},
+                                 log=lambda s: None)
+        self.logs: list[str] = []
+        self.comp = Companion(b, config, clock=self.now, log=self.logs.append)
+        self.errors: list[np.ndarray] = []  # truth − reference in FLY (3,), m
+        self.est_errors: list[float] = []  # |estimate − reference| in FLY, m
+        self.fly_t: list[float] = []
+        self.modes: set[int] = set()
+
+    def now(self) -> float:
+        return self.k * DT
+
+    def tick(self) -> None:
+        self.proc.control_step()
+        self.k += 1
+        self.comp.step(self.now())
+        ref = self.comp.reference
+        if ref is not None and ref.kind is SetpointKind.TRAJECTORY and \
+                self.comp.phase is Phase.FLY:
+            truth = self.proc.sim.state.pos_ned_m
+            self.errors.append(truth - ref.reference.pos_ned_m)
+            self.est_errors.append(float(np.linalg.norm(self.comp.estimate.pos_ned_m
+                                                        - ref.reference.pos_ned_m)))
+            self.fly_t.append(ref.t_traj_s)
+        tel = self.proc.server.autopilot.telemetry(self.proc.server.state)
+        self.modes.add(tel.custom_mode)
+
+    def run_until(self, done, timeout_s: float) -> None:
+        for _ in range(round(timeout_s / DT)):
+            self.tick()
+            if done():
+                return
+        raise AssertionError(f"timed out in {self.comp.phase}: {self.logs[-5:]}")
+
+    def close(self) -> None:
+        self.proc.close()
+
+
+def _fly(config: CompanionConfig) -> Lockstep:
+    ls = Lockstep(config)
+    try:
+        ls.run_until(lambda: ls.comp.phase is Phase.FLY, 30.0)
+        tel = ls.proc.server.autopilot.telemetry(ls.proc.server.state)
+        assert tel.armed and tel.custom_mode == PX4_OFFBOARD
+        # at the helix's start: 2 m above the take-off point, x = 0 (origin shifted by a_x)
+        start = ls.comp.trajectory.sample(0.0).pos_ned_m
+        assert np.allclose(start, [0.0, 0.0, -2.0], atol=0.1)
+        assert np.linalg.norm(ls.comp.estimate.pos_ned_m - start) < 0.2
+        assert np.linalg.norm(ls.proc.sim.state.pos_ned_m - start) < 0.5
+        ls.run_until(lambda: ls.comp.finished, 20.0)
+        for _ in range(round(1.0 / DT)):
+            ls.tick()
+    finally:
+        ls.close()
+    return ls
+
+
+def _check_flight(ls: Lockstep, bound_m: float, duration_s: float) -> str:
+    comp = ls.comp
+    assert comp.phase is Phase.DONE, comp.state.reason
+    assert [s.split(" (")[0] for s in comp.statuses] == [
+        "Offboard: streaming", "Offboard: request offboard", "Offboard: arming",
+        "Offboard: goto start", "Offboard: fly", "Offboard: handback", "Offboard: done"]
+    t = np.array(ls.fly_t)
+    assert t[-1] > duration_s - 0.02
+    err = np.array(ls.errors)[t >= 2.0]
+    e3 = np.linalg.norm(err, axis=1)
+    eh = np.hypot(err[:, 0], err[:, 1])
+    ee = np.array(ls.est_errors)[t >= 2.0]
+    report = (f"truth 3D max {e3.max():.3f} rms {np.sqrt(np.mean(e3**2)):.3f}, horizontal max "
+              f"{eh.max():.3f}, estimate-vs-reference max {ee.max():.3f} m")
+    # horizontal and in the autopilot's own frame: the control error; the vertical truth
+    # error also holds the plant autopilot's local-z offset (~0.2 m after take-off)
+    assert eh.max() < bound_m and ee.max() < bound_m, report
+    assert e3.max() < bound_m + 0.2, report
+    tel = ls.proc.server.autopilot.telemetry(ls.proc.server.state)
+    assert tel.custom_mode == PX4_HOLD and tel.armed
+    assert PX4_OFFBOARD in ls.modes
+    # the helix climbed: 0.5 m/s over the flight
+    assert tel.pos_ned_m[2] < -2.0 - 0.5 * duration_s + 0.5
+    return report
+
+
+def test_motor_mode_ndob_flies_the_helix_and_hands_back_to_hold():
+    ls = _fly(CompanionConfig(mode="motors", controller="ndob", duration_s=8.0))
+    print("\nmotors/ndob:", _check_flight(ls, 0.3, 8.0))
+
+
+def test_attitude_mode_ndob_flies_the_helix_and_hands_back_to_hold():
+    ls = _fly(CompanionConfig(mode="attitude", controller="ndob", duration_s=8.0))
+    print("\nattitude/ndob:", _check_flight(ls, 0.5, 8.0))
+
+
+def test_config_and_cli_errors():
+    with pytest.raises(Exception, match="mode"):
+        CompanionConfig(mode="rates")
+    assert main(["--connect", "bogus://x"]) == 2
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    try:
+        assert main(["--connect", f"udpin://127.0.0.1:{s.getsockname()[1]}"]) == 2
+    finally:
+        s.close()
+    assert CompanionConfig(handback=Mode.LAND).handback is Mode.LAND
