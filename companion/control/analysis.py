@@ -106,11 +106,4 @@ def an_row(k_a: float, k_b: float, k_o: float, d1: float) -> tuple[float, float,
 
 
 if __name__ == "__main__":
-    import sys
-
-    if len(sys.argv) > 1:  # a scenario name or file: use its NDOB gains
-        from sitl_plant.scenario import load_scenario
-
-        print(paper_bounds_table(load_scenario(sys.argv[1]).ndob))
-    else:
-        print(paper_bounds_table())
+    print(paper_bounds_table())
