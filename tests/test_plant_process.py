@@ -7,20 +7,12 @@ import sys
 import time
 from pathlib import Path
 
+from netutil import free_udp_ports
 from pymavlink import mavutil
 
 SCRIPT = str(Path(sys.executable).parent / "sitl-plant")
 
 
-def free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def links(ports: list[int]) -> list[str]:

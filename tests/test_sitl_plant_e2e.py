@@ -16,7 +16,6 @@ import os
 import queue
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -38,6 +37,7 @@ from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync, PositionNed
 from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ParamResult  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 from mavsdk.logging import LogLevel, log_subscribe  # noqa: E402
+from netutil import free_udp_ports  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -52,16 +52,6 @@ EARTH_RADIUS_M = 6378137.0
 # The plant process
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """n distinct UDP ports that were free a moment ago (all bound at once, then released)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 @dataclass
