@@ -66,6 +66,7 @@ from companion.mavlink.profile import Mode, Px4Profile
 from companion.params import ConfigError
 from companion.trajectory import Helix
 from companion.types import AttitudeSample, ImuSample, PositionSample, StateEstimate
+from mavlink_bridge.params import ParamServer, ParamTable
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 
 MODES = ("motors", "attitude", "position")
@@ -122,6 +123,12 @@ class Companion:
         self.ndob = NdobController(self.ndob_gains, self.vehicle, alloc,
                                    motor_model(self.airframe, "rotors"), config.dt_s)
         self.pid = PidController(self.pid_gains, self.vehicle, alloc)
+        self._alloc = alloc
+        # The controller gains are parameters of the companion component, so a ground station
+        # (through the bridge) reads and tunes them live, within their declared bounds.
+        conn = self.link.conn
+        self.params = ParamServer(ParamTable((self.ndob_gains, self.pid_gains)),
+                                  sysid=conn.system_id, compid=conn.component_id)
         self.machine: OffboardMachine | None = None  # built once the first estimate exists
         self.state: OffboardState | None = None
         self.ekf: EkfState | None = None
@@ -163,6 +170,7 @@ class Companion:
         for pv in u.param_values:
             if pv.name in self.profile.required_params:
                 self.profile = self.profile.with_param(pv.name, float(pv.value))
+        self._serve_params(u.messages, now_s)
         self._estimate(u.samples, now_s)
         if self.machine is None:
             if self.estimate is None:
@@ -190,6 +198,31 @@ class Companion:
                 link.send(M.MAVLink_statustext_message(act.severity, act.text.encode(), 0, 0))
                 self._log(f"companion: {act.text}")
         self.steps += 1
+
+    def _serve_params(self, messages: tuple, now_s: float) -> None:
+        """PARAM_* addressed to this component; a change takes effect at the next step (the
+        controllers are rebuilt with the new gains and keep their state)."""
+        out: list = []
+        for msg in messages:
+            if msg.get_type().startswith("PARAM_"):
+                res = self.params.process(msg, now_s)
+                out.extend(res.messages)
+                if res.error:
+                    self._log(f"companion: {res.error}")
+                    out.append(M.MAVLink_statustext_message(
+                        4, res.error.encode()[:50], 0, 0))
+                if res.changed:
+                    self._apply_gains(self.params.table)
+        out.extend(self.params.poll(now_s))
+        for m in out:
+            self.link.send(m)
+
+    def _apply_gains(self, table: ParamTable) -> None:
+        self.ndob_gains = table.group(NdobGains)
+        self.pid_gains = table.group(PidGains)
+        self.ndob = NdobController(self.ndob_gains, self.vehicle, self._alloc,
+                                   motor_model(self.airframe, "rotors"), self.config.dt_s)
+        self.pid = PidController(self.pid_gains, self.vehicle, self._alloc)
 
     def _estimate(self, samples: tuple, now_s: float) -> None:
         for s in samples:
