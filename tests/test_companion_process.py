@@ -131,3 +131,30 @@ def test_config_and_cli_errors():
     finally:
         s.close()
     assert CompanionConfig(handback=Mode.LAND).handback is Mode.LAND
+
+
+def test_autopilot_heartbeat_loss_aborts_and_stops_streaming():
+    """The plant goes silent mid-flight (process gone): samples stop first (0.5 s: the
+    companion tries to hand back to HOLD), then the heartbeat times out (3 s): it aborts —
+    never fighting the autopilot's own failsafe — and stops sending setpoints."""
+    ls = Lockstep(CompanionConfig(mode="attitude", controller="ndob", duration_s=30.0))
+    try:
+        ls.run_until(lambda: ls.comp.phase is Phase.FLY, 30.0)
+        t_lost = ls.now()
+        seen: dict[Phase, float] = {}
+        while not ls.comp.finished and ls.now() - t_lost < 10.0:
+            ls.k += 1  # time passes, the plant does not step: no telemetry, no heartbeat
+            ls.comp.step(ls.now())
+            seen.setdefault(ls.comp.phase, ls.now() - t_lost)
+        assert ls.comp.phase is Phase.ABORTED
+        assert 0.4 <= seen[Phase.HANDBACK] <= 0.7
+        # 3 s after the last heartbeat, which came 0–1 s before the plant went silent
+        assert 2.0 <= seen[Phase.ABORTED] <= 3.1
+        sent_at_abort = ls.comp.link.conn.stats.sent
+        for _ in range(round(1.0 / DT)):
+            ls.k += 1
+            ls.comp.step(ls.now())
+        # after the abort only the companion's own 1 Hz heartbeat goes out, no setpoints
+        assert ls.comp.link.conn.stats.sent - sent_at_abort <= 2
+    finally:
+        ls.close()
