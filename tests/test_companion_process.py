@@ -158,3 +158,56 @@ def test_autopilot_heartbeat_loss_aborts_and_stops_streaming():
         assert ls.comp.link.conn.stats.sent - sent_at_abort <= 2
     finally:
         ls.close()
+
+
+def test_companion_flies_through_the_bridge_with_20_percent_loss():
+    """plant ⇄ mavlink-bridge router ⇄ companion, in process and lockstep, the router dropping
+    20 % of what it forwards in each direction (seeded): the companion still gets its stream
+    requests and mode changes through (retries), flies the helix and hands back."""
+    from mavlink_bridge.connection import MavConnection
+    from mavlink_bridge.router import ImpairedTransport, Router
+    from mavlink_bridge.transport import LinkImpairment
+
+    k = {"k": 0}
+
+    def now() -> float:
+        return k["k"] * DT
+
+    p_side, r_plant = MemoryTransport.pair(clock=now)
+    r_comp, c_side = MemoryTransport.pair(clock=now)
+    proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
+                        home=GeoPoint(*PX4_HOME), transports={"onboard": p_side},
+                        log=lambda s: None)
+    lossy = LinkImpairment(loss=0.2)
+    router = Router([
+        ("autopilot", MavConnection(ImpairedTransport(r_plant, lossy, seed=[7, 1], clock=now),
+                                    system_id=1, component_id=158)),
+        ("companion", MavConnection(ImpairedTransport(r_comp, lossy, seed=[7, 2], clock=now),
+                                    system_id=1, component_id=158)),
+    ], clock=now)
+    logs: list[str] = []
+    comp = Companion(c_side, CompanionConfig(mode="attitude", duration_s=6.0), clock=now,
+                     log=logs.append)
+    errors = []
+    try:
+        for _ in range(round(60.0 / DT)):
+            proc.control_step()
+            router.step(0.0)
+            k["k"] += 1
+            comp.step(now())
+            router.step(0.0)
+            ref = comp.reference
+            if comp.phase is Phase.FLY and ref is not None and ref.t_traj_s >= 2.0:
+                errors.append(np.linalg.norm(proc.sim.state.pos_ned_m - ref.reference.pos_ned_m))
+            if comp.finished:
+                break
+        assert comp.phase is Phase.DONE, logs[-5:]
+        dropped = sum(link.injected_dropped for link in router.snapshot().links)
+        assert dropped > 1000  # the loss really was there
+        e = np.array(errors)
+        print(f"\nthrough the bridge, 20 % loss: max {e.max():.3f} m, rms "
+              f"{np.sqrt(np.mean(e ** 2)):.3f} m over {len(e)} steps")
+        assert len(e) > 500 and e.max() < 0.5
+    finally:
+        proc.close()
+        router.close()
