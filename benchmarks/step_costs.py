@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from companion.estimation.ekf import ekf_step
-from sitl_plant.runner import build_controller
+from sitl_plant.runner import build_controller, truth_estimate
 from sitl_plant.scenario import load_scenario
 from sitl_plant.sim import Simulation
 
@@ -39,12 +39,7 @@ def main() -> None:
     sim = Simulation(sc)
     # A short closed-loop run on truth to collect realistic inputs.
     ctrl = build_controller("ndob", sc)
-    from companion.types import StateEstimate
-
-    def truth(s, t):
-        return StateEstimate(t, s.pos_ned_m, s.vel_ned_m_s, s.euler_rad, s.omega_frd_rad_s)
-
-    st = ctrl.init(truth(sim.state, 0.0))
+    st = ctrl.init(truth_estimate(0.0, sim.state))
     states, refs, ests, cmds, exts, samples = [], [], [], [], [], []
     pending: list = []
     from companion.estimation.ekf import ekf_init
@@ -54,7 +49,7 @@ def main() -> None:
     first = None  # index of the control step at which the EKF can start
     for i in range(n):
         t = sim.time_s
-        est = truth(sim.state, t)
+        est = truth_estimate(t, sim.state)
         ref = sc.trajectory.sample(t)
         ests.append(est)
         refs.append(ref)

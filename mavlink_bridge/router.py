@@ -55,6 +55,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from companion.fileio import write_text_atomic
 from companion.params import ConfigError
 from mavlink_bridge.connection import MavConnection, ReceivedMessage
 from mavlink_bridge.transport import (
@@ -319,11 +320,8 @@ class RouterSnapshot:
 
 
 def write_json_atomic(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never torn)."""
-    tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    """Write the JSON ``text`` to ``path`` atomically (never torn)."""
+    write_text_atomic(path, text)
 
 
 def _fmt_peer(peer: Peer) -> str:

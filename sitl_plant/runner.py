@@ -62,7 +62,8 @@ class RunResult:
     metrics: RunMetrics
 
 
-def _truth_estimate(t_s: float, s: RigidBodyState) -> StateEstimate:
+def truth_estimate(t_s: float, s: RigidBodyState) -> StateEstimate:
+    """Ground truth as the controllers' StateEstimate (the estimator switched off)."""
     return StateEstimate(t_s, s.pos_ned_m, s.vel_ned_m_s, s.euler_rad, s.omega_frd_rad_s)
 
 
@@ -121,7 +122,7 @@ def run_inproc(
                 if ekf_state is not None:
                     ekf_state, estimate = ekf_step(ekf_state, pending, t, scenario.ekf)
             else:
-                estimate = _truth_estimate(t, sim.state)
+                estimate = truth_estimate(t, sim.state)
             if estimate is not None:
                 ref = traj.sample(t) if t >= 0.0 else _held(ref0)
                 if ctrl_state is None:
