@@ -15,7 +15,10 @@ import time
 
 import numpy as np
 
+from companion.control.ndob import position_init, position_step, thrust_vector_to_attitude
+from companion.control.pid import PidState, pid_cascade_step
 from companion.estimation.ekf import ekf_step
+from companion.geometry import euler_to_quat, euler_to_rotation
 from sitl_plant.runner import build_controller, truth_estimate
 from sitl_plant.scenario import load_scenario
 from sitl_plant.sim import Simulation
@@ -85,6 +88,26 @@ def main() -> None:
         holder["p"], _ = pid.step(holder["p"], ests[i], refs[i], sc.control_dt_s)
 
     results["PID cascade step (with allocation)"] = timed(pid_step, n)
+    # Attitude mode (what companion.process runs when the autopilot gets attitude setpoints):
+    # the NDOB position loop and Step 2, or the PID cascade without allocation.
+    g, veh, dt = sc.ndob, nd.vehicle, sc.control_dt_s
+    holder["a"], holder["f"] = position_init(g, ests[0], veh), veh.hover_thrust_n
+
+    def ndob_att_step(i: int) -> None:
+        u_applied = holder["f"] * euler_to_rotation(ests[i].euler_rad)[:, 2]
+        holder["a"], out = position_step(holder["a"], ests[i], refs[i], u_applied, dt, g, veh)
+        holder["f"], euler_d = thrust_vector_to_attitude(out.u_ned_n, refs[i].yaw_rad)
+        euler_to_quat(euler_d)
+
+    results["NDOB attitude mode (position_step + Step 2 + quaternion)"] = timed(
+        ndob_att_step, n)
+    holder["q"] = PidState()
+
+    def pid_att_step(i: int) -> None:
+        holder["q"], _ = pid_cascade_step(holder["q"], ests[i], refs[i], dt, pid.gains,
+                                          pid.vehicle)
+
+    results["PID attitude mode (pid_cascade_step)"] = timed(pid_att_step, n)
     # EKF: replay the recorded sample stream in order from where it could start.
     holder["e"] = ekf0
     m_ekf = n - first

@@ -18,6 +18,8 @@ E3 = np.array([0.0, 0.0, 1.0])
 
 def wrap_pi(angle_rad: float | np.ndarray) -> float | np.ndarray:
     """Wrap an angle (or array of angles) to (-π, π]."""
+    if type(angle_rad) is float:  # fast path, same arithmetic as np.mod (Python float %)
+        return math.pi - (math.pi - angle_rad) % (2.0 * math.pi)
     wrapped = np.pi - np.mod(np.pi - np.asarray(angle_rad, dtype=float), 2.0 * np.pi)
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
@@ -35,6 +37,16 @@ def euler_to_rotation(euler_rad: np.ndarray) -> np.ndarray:
             [-st, sf * ct, cf * ct],
         ]
     )
+
+
+def body_z_ned(euler_rad: np.ndarray) -> np.ndarray:
+    """R(η) e3 (3,): the body z axis in NED, the third column of :func:`euler_to_rotation`
+    without building the 3×3 matrix (thrust acts along −body z: ``u = f · body_z_ned(η)``)."""
+    phi, theta, psi = float(euler_rad[0]), float(euler_rad[1]), float(euler_rad[2])
+    cf, sf = math.cos(phi), math.sin(phi)
+    st = math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array((cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * math.cos(theta)))
 
 
 def rotation_to_euler(r_body_to_ned: np.ndarray) -> np.ndarray:

@@ -34,9 +34,12 @@ import select
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from companion.airframe import allocator, load_airframe, motor_model, vehicle_model
@@ -49,8 +52,18 @@ from companion.control.ndob import (
 )
 from companion.control.pid import PidController, PidGains, PidState, pid_cascade_step
 from companion.estimation.ekf import EkfConfig, EkfState, ekf_init, ekf_step
-from companion.geometry import euler_to_quat, euler_to_rotation
-from companion.mavlink.link import CompanionLink, companion_connection
+from companion.flightlog import FlightLog
+from companion.flightplan import load_flight_plan
+from companion.geo import GeoPoint, MapProjection
+from companion.geometry import body_z_ned, euler_to_quat
+from companion.mavlink.link import CompanionLink, LinkUpdate, companion_connection
+from companion.mavlink.mission_client import (
+    DownloadPhase,
+    MissionClient,
+    MissionDownload,
+    MissionPath,
+    mission_path,
+)
 from companion.mavlink.offboard import (
     OffboardConfig,
     OffboardInputs,
@@ -62,10 +75,12 @@ from companion.mavlink.offboard import (
     SetpointKind,
     Status,
 )
-from companion.mavlink.profile import Mode, Px4Profile
+from companion.mavlink.profile import Mode, Px4Profile, command
 from companion.params import ConfigError
-from companion.trajectory import Helix
+from companion.trajectory import Helix, Trajectory
 from companion.types import AttitudeSample, ImuSample, PositionSample, StateEstimate
+from companion.waypoints import MinSnapTrajectory
+from mavlink_bridge.connection import ReceivedMessage
 from mavlink_bridge.params import ParamServer, ParamTable
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 
@@ -73,6 +88,16 @@ MODES = ("motors", "attitude", "position")
 CONTROLLERS = ("ndob", "pid")
 CONTROL_DT_S = 0.004  # 250 Hz
 _ACTIVE = (SetpointKind.GOTO, SetpointKind.TRAJECTORY)
+# Motor-mode take-off (PX4: COM_SPOOLUP_TIME 1 s, then MPC_TKO_RAMP_T): idle, then a ramp of
+# the collective (fractions of the hover thrust) until the vehicle has risen LIFTOFF_M.
+LIFTOFF_M = 0.1
+SPOOLUP_S = 1.0
+TAKEOFF_RAMP_S = 1.5
+IDLE_THRUST = 0.15
+TAKEOFF_THRUST = 1.25
+_ID_TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
+_ID_GPS_GLOBAL_ORIGIN = M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+_CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +115,15 @@ class CompanionConfig:
     helix_omega_rad_s: float = math.pi / 2.0
     helix_climb_m_s: float = 0.5
     dt_s: float = CONTROL_DT_S
+    # A given trajectory (absolute local NED, e.g. a scenario's [trajectory]) replaces the
+    # helix placed relative to the vehicle; "mission" (trajectory_source) the uploaded mission.
+    trajectory: Trajectory | None = None
+    trajectory_source: str = "helix"  # helix | given | mission
+    start_at_s: float | None = None  # FLY from this autopilot time (see OffboardConfig)
+    ndob_gains: NdobGains = NdobGains()
+    pid_gains: PidGains = PidGains()
+    mission_speed_m_s: float = 1.0
+    mission_acc_m_s2: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -99,26 +133,45 @@ class CompanionConfig:
                               f"{', '.join(CONTROLLERS)}")
         if not (math.isfinite(self.dt_s) and 1e-4 <= self.dt_s <= 0.1):
             raise ConfigError(f"CompanionConfig.dt_s = {self.dt_s!r}: must be in [1e-4, 0.1] s")
+        if self.trajectory_source not in ("helix", "given", "mission"):
+            raise ConfigError(f"CompanionConfig.trajectory_source = {self.trajectory_source!r}: "
+                              "one of helix, given, mission")
+        if (self.trajectory is not None) != (self.trajectory_source == "given"):
+            raise ConfigError("CompanionConfig: trajectory given iff trajectory_source is 'given'")
+        if self.start_at_s is not None and not (math.isfinite(self.start_at_s)
+                                                and self.start_at_s >= 0.0):
+            raise ConfigError(f"CompanionConfig.start_at_s = {self.start_at_s!r}: must be ≥ 0 s")
+        for name in ("mission_speed_m_s", "mission_acc_m_s2"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.05 <= v <= 20.0):
+                raise ConfigError(f"CompanionConfig.{name} = {v!r}: must be in [0.05, 20]")
         if not (math.isfinite(self.climb_m) and 0.0 <= self.climb_m <= 50.0):
             raise ConfigError(f"CompanionConfig.climb_m = {self.climb_m!r}: must be in [0, 50]")
 
 
 class Companion:
     """One companion on one transport (module docstring). ``clock`` stamps received messages
-    (default monotonic; the simulation clock in lockstep); ``log`` gets one-line strings."""
+    (default monotonic; the simulation clock in lockstep); ``log`` gets one-line strings;
+    ``log_path``: the flight log CSV (:mod:`companion.flightlog`), written as it goes."""
 
     def __init__(self, transport: Transport, config: CompanionConfig = CompanionConfig(), *,
                  clock: Callable[[], float] | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 log_path: Path | None = None) -> None:
         self.config = config
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-        self.link = CompanionLink(companion_connection(transport, clock=clock), log=self._log)
+        self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
+        self._lockstep = False
+        conn_clock = clock if clock is not None else None
+        self.link = CompanionLink(
+            companion_connection(transport, clock=conn_clock or self._clock), log=self._log)
+        self._wall_clock = clock is None
         self.airframe = load_airframe(config.airframe)
         self.vehicle = vehicle_model(self.airframe)
         self.profile = Px4Profile.for_airframe(self.airframe)
         self.ekf_config = EkfConfig()
-        self.ndob_gains = NdobGains()
-        self.pid_gains = PidGains()
+        self.ndob_gains = config.ndob_gains
+        self.pid_gains = config.pid_gains
         alloc = allocator(self.airframe, "rotors")
         self.ndob = NdobController(self.ndob_gains, self.vehicle, alloc,
                                    motor_model(self.airframe, "rotors"), config.dt_s)
@@ -134,7 +187,10 @@ class Companion:
         self.ekf: EkfState | None = None
         self.estimate: StateEstimate | None = None
         self.reference: Setpoint | None = None  # the last setpoint streamed
+        self.trajectory: Trajectory | None = None
+        self.mission: MissionPath | None = None
         self.stop_requested = False
+        self.fatal: str | None = None  # gave up before OFFBOARD (e.g. no mission)
         self.steps = 0
         self.statuses: list[str] = []
         self._ctrl: object | None = None  # controller state while active (GOTO/FLY/HANDBACK)
@@ -145,11 +201,25 @@ class Companion:
         self._imu: ImuSample | None = None
         self._params_requested = False
         self._started_s = math.nan
+        self._out: tuple | None = None  # what the controller produced this step (for the log)
+        self._ground_z_m = 0.0  # motors mode: NED z where the vehicle was armed
+        self._armed_s: float | None = None  # motors mode: take-off started (on the ground)
+        self._airborne = False
+        self._mission_client: MissionClient | None = None
+        self._mission_dl: MissionDownload | None = None
+        self._origin: GeoPoint | None = None
+        self._origin_asked_s = -math.inf
+        self.flight_log = FlightLog(log_path, _PHASES) if log_path is not None else None
+
+    def _clock(self) -> float:
+        return self._tick_s if self._lockstep else time.monotonic()
 
     # -- state -----------------------------------------------------------------------------
 
     @property
     def phase(self) -> Phase:
+        if self.fatal is not None and self.state is None:
+            return Phase.ABORTED
         return Phase.CONNECTING if self.state is None else self.state.phase
 
     @property
@@ -158,24 +228,48 @@ class Companion:
 
     # -- the step --------------------------------------------------------------------------
 
-    def step(self, now_s: float) -> None:
-        """One control step at ``now_s`` (companion clock, s)."""
+    def step(self, now_s: float, received: Sequence[ReceivedMessage] | None = None) -> None:
+        """One control step at ``now_s`` (companion clock, s): receive (``received``: messages
+        already read from the connection, else read here), estimate, decide, send."""
+        u = self._receive(now_s, received)
+        self._control(u, now_s)
+
+    def _receive(self, now_s: float, received: Sequence[ReceivedMessage] | None) -> LinkUpdate:
         if self._started_s != self._started_s:
             self._started_s = now_s
         link = self.link
         if not self._params_requested:
             link.request_params(self.profile.required_params, now_s)
             self._params_requested = True
-        u = link.poll(now_s)
+        u = link.poll(now_s, received)
         for pv in u.param_values:
             if pv.name in self.profile.required_params:
-                self.profile = self.profile.with_param(pv.name, float(pv.value))
+                try:
+                    self.profile = self.profile.with_param(pv.name, float(pv.value))
+                except ConfigError as exc:  # e.g. MPC_THR_HOVER 5.0: keep the old value
+                    self._log(f"companion: autopilot parameter refused: {exc}")
         self._serve_params(u.messages, now_s)
+        for msg in u.messages:
+            mid = msg.get_msgId()
+            if mid == _ID_TIMESYNC and msg.tc1 == 0 and not self._lockstep:
+                # answered as MAVSDK and PX4 do (in lockstep the loop answers after the step)
+                link.send(M.MAVLink_timesync_message(max(1, round(now_s * 1e9)), msg.ts1))
+            elif mid == _ID_GPS_GLOBAL_ORIGIN and _source(msg) == link.target:
+                self._origin = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7,
+                                        msg.altitude * 1e-3)
+        return u
+
+    def _control(self, u: LinkUpdate, now_s: float) -> None:
+        link = self.link
         self._estimate(u.samples, now_s)
         if self.machine is None:
+            if self.fatal is not None:
+                return
             if self.estimate is None:
                 if now_s - self._started_s > 30.0 and self.state is None:
-                    self._log("companion: no estimate after 30 s")
+                    self._fail("no estimate after 30 s")
+                return
+            if self.config.trajectory_source == "mission" and not self._mission_ready(u, now_s):
                 return
             self._build_machine(self.estimate)
         assert self.machine is not None and self.state is not None
@@ -188,16 +282,67 @@ class Companion:
             stop_requested=self.stop_requested,
             autopilot_error=self.profile.check_autopilot(ap.autopilot) if ap else None)
         self.state, actions = self.machine.step(self.state, inp, now_s)
+        self._out = None
+        sp_sent: Setpoint | None = None
         for act in actions:
             if isinstance(act, Setpoint):
                 self._setpoint(act, now_s)
+                sp_sent = act
             elif isinstance(act, SendCommand):
                 link.send_command_long(act.command, act.confirmation)
             elif isinstance(act, Status):
                 self.statuses.append(act.text)
                 link.send(M.MAVLink_statustext_message(act.severity, act.text.encode(), 0, 0))
                 self._log(f"companion: {act.text}")
+        if self.flight_log is not None and sp_sent is not None and self.estimate is not None:
+            o = self._out or (None, math.nan, None, None, None)
+            self.flight_log.step(now_s + (self._offset_s if self._wall_clock else 0.0),
+                                 _PHASES.index(self.state.phase.value), sp_sent.t_traj_s,
+                                 sp_sent.reference, self.estimate, *o)
         self.steps += 1
+
+    def _fail(self, reason: str) -> None:
+        self.fatal = reason
+        self._log(f"companion: {reason}")
+        self.statuses.append(reason)
+        self.link.send(M.MAVLink_statustext_message(3, reason.encode()[:50], 0, 0))
+
+    def _mission_ready(self, u: LinkUpdate, now_s: float) -> bool:
+        """Download the mission and the local origin; True once the path is built."""
+        link = self.link
+        if not u.heartbeat_fresh:
+            return False
+        if self._origin is None and now_s - self._origin_asked_s >= 1.0:
+            link.send_command_long(command(_CMD_REQUEST_MESSAGE, float(_ID_GPS_GLOBAL_ORIGIN),
+                                           name="REQUEST_MESSAGE"))
+            self._origin_asked_s = now_s
+        if self._mission_client is None:
+            self._mission_client = MissionClient(
+                target=link.target, own=(link.conn.system_id, link.conn.component_id))
+            self._mission_dl, out = self._mission_client.start(now_s)
+        else:
+            assert self._mission_dl is not None
+            self._mission_dl, out = self._mission_client.step(self._mission_dl, u.messages,
+                                                              now_s)
+        for m in out:
+            link.send(m)
+        dl = self._mission_dl
+        assert dl is not None
+        if dl.phase is DownloadPhase.FAILED:
+            self._fail(f"mission download failed: {dl.reason}")
+            return False
+        if dl.phase is not DownloadPhase.DONE or self._origin is None:
+            return False
+        try:
+            assert self.estimate is not None
+            self.mission = mission_path(dl.waypoints, MapProjection(self._origin),
+                                        self.estimate.pos_ned_m)
+        except ValueError as exc:
+            self._fail(f"mission not flyable: {exc}")
+            return False
+        self._log(f"companion: mission of {len(dl.waypoints)} item(s) downloaded, "
+                  f"{len(self.mission.points_ned_m)} point(s) to fly")
+        return True
 
     def _serve_params(self, messages: tuple, now_s: float) -> None:
         """PARAM_* addressed to this component; a change takes effect at the next step (the
@@ -243,16 +388,40 @@ class Companion:
 
     def _build_machine(self, est: StateEstimate) -> None:
         c = self.config
-        p = est.pos_ned_m
-        # helix start (t = 0) at origin + [a_x, 0, 0]: put it climb_m above the vehicle
-        origin = (float(p[0]) - c.helix_amp_x_m, float(p[1]), float(p[2]) - c.climb_m)
-        helix = Helix(origin, c.helix_amp_x_m, c.helix_amp_y_m, c.helix_omega_rad_s,
-                      c.helix_climb_m_s, float(est.euler_rad[2]))
-        self.trajectory = helix
-        self.machine = OffboardMachine(OffboardConfig(self.profile, helix,
-                                                      duration_s=c.duration_s,
-                                                      handback=c.handback))
+        handback = c.handback
+        if c.trajectory_source == "given":
+            assert c.trajectory is not None
+            traj: Trajectory = c.trajectory
+        elif c.trajectory_source == "mission":
+            assert self.mission is not None
+            mp = self.mission
+            traj = MinSnapTrajectory.through(
+                np.array(mp.points_ned_m), max_speed_m_s=c.mission_speed_m_s,
+                max_acc_m_s2=c.mission_acc_m_s2, hold_s=np.array(mp.hold_s),
+                yaw_rad=float(est.euler_rad[2]))
+            if mp.ends_with is not None:
+                handback = Mode.LAND
+        else:
+            p = est.pos_ned_m
+            # helix start (t = 0) at origin + [a_x, 0, 0]: put it climb_m above the vehicle
+            origin = (float(p[0]) - c.helix_amp_x_m, float(p[1]), float(p[2]) - c.climb_m)
+            traj = Helix(origin, c.helix_amp_x_m, c.helix_amp_y_m, c.helix_omega_rad_s,
+                         c.helix_climb_m_s, float(est.euler_rad[2]))
+        duration = c.duration_s
+        if duration is None and isinstance(traj, MinSnapTrajectory):
+            duration = traj.duration_s
+        self.trajectory = traj
+        self.machine = OffboardMachine(OffboardConfig(self.profile, traj, duration_s=duration,
+                                                      handback=handback,
+                                                      start_at_s=self._start_at()))
         self.state = self.machine.init()
+
+    def _start_at(self) -> float | None:
+        """``start_at_s`` is in the autopilot's clock; the machine runs in ours."""
+        at = self.config.start_at_s
+        if at is None:
+            return None
+        return at - (self._offset_s if self._wall_clock else 0.0)
 
     # -- setpoints ---------------------------------------------------------------------------
 
@@ -272,10 +441,20 @@ class Companion:
             self._ctrl = None
         dt = c.dt_s
         if c.mode == "motors":
+            armed = ap is not None and ap.armed
+            # until airborne: idle (the autopilot may arm before its heartbeat tells us),
+            # then the take-off ramp
+            if not self._airborne and self._takeoff(est, now_s, tgt, link, armed):
+                return
             ctl = self.ndob if c.controller == "ndob" else self.pid
             st = self._ctrl if self._ctrl is not None else ctl.init(est)
             st, out = ctl.step(st, est, sp.reference, dt)  # type: ignore[arg-type]
-            self._ctrl = st if link.autopilot is not None and link.autopilot.armed else None
+            self._ctrl = st if armed else None
+            if not armed:
+                self._airborne = False
+            req = out.requested
+            self._out = (out.euler_sp_rad, req.thrust_n, req.torque_frd_nm, out.d_p_hat_m_s2,
+                         out.d_eta_hat_rad_s2)
             link.send_setpoint(self.profile.motor_setpoint(
                 out.command.rotor_omega_rad_s, target=tgt, time_usec=link.time_usec(now_s)))
             return
@@ -283,27 +462,63 @@ class Companion:
         if c.controller == "ndob":
             st = self._ctrl if self._ctrl is not None else position_init(
                 self.ndob_gains, est, self.vehicle)
-            u_applied = self._thrust_prev_n * euler_to_rotation(est.euler_rad)[:, 2]
+            u_applied = self._thrust_prev_n * body_z_ned(est.euler_rad)
             st, out = position_step(st, est, sp.reference, u_applied, dt, self.ndob_gains,
                                     self.vehicle)
             thrust_n, euler_d = thrust_vector_to_attitude(out.u_ned_n, sp.reference.yaw_rad)
             q = euler_to_quat(euler_d)
+            self._out = (euler_d, thrust_n, None, out.d_p_hat_m_s2, None)
         else:
             st = self._ctrl if self._ctrl is not None else PidState()
             st, pout = pid_cascade_step(st, est, sp.reference, dt, self.pid_gains,
                                         self.vehicle)
             thrust_n, q = pout.thrust_n, pout.q_sp_wxyz
+            self._out = (pout.euler_sp_rad, thrust_n, None, None, None)
         self._ctrl = st if ap is not None and ap.armed else None
         # what the autopilot will make of it: the normalised thrust, clipped to [0, 1]
         self._thrust_prev_n = self.profile.thrust_n(self.profile.thrust_norm(thrust_n))
         link.send_setpoint(self.profile.attitude_setpoint(
             q, thrust_n, target=tgt, time_boot_ms=link.time_boot_ms(now_s)))
 
-    # -- real time ---------------------------------------------------------------------------
+    def _takeoff(self, est: StateEstimate, now_s: float, tgt: tuple[int, int],
+                 link: CompanionLink, armed: bool) -> bool:
+        """Motor mode on the ground, as PX4's spool-up and take-off ramp: equal rotors (no
+        torque: the gear keeps the vehicle level) at idle for ``SPOOLUP_S``, then the
+        collective ramped up until the vehicle has risen ``LIFTOFF_M``; the controller (its
+        observers started fresh) takes over from there. The observers are not run on the
+        ground: they would take the gear's reaction for a disturbance and wind up against it.
+        Returns False once airborne."""
+        if not armed:
+            self._armed_s = None
+        elif self._armed_s is None:
+            self._armed_s = now_s
+            self._ground_z_m = float(est.pos_ned_m[2])
+        if armed and float(est.pos_ned_m[2]) < self._ground_z_m - LIFTOFF_M:
+            self._airborne = True
+            self._armed_s = None
+            self._ctrl = None
+            self._log("companion: airborne")
+            return False
+        hover = self.vehicle.mass_kg * 9.81
+        t = now_s - self._armed_s if self._armed_s is not None else 0.0
+        ramp = min(max((t - SPOOLUP_S) / TAKEOFF_RAMP_S, 0.0), 1.0)
+        thrust = hover * (IDLE_THRUST + (TAKEOFF_THRUST - IDLE_THRUST) * ramp)
+        alloc = self._alloc.allocate(thrust, np.zeros(3))
+        self._out = (np.array([0.0, 0.0, float(est.euler_rad[2])]), thrust, np.zeros(3),
+                     None, None)
+        link.send_setpoint(self.profile.motor_setpoint(
+            alloc.omega_rad_s, target=tgt, time_usec=link.time_usec(now_s)))
+        return True
+
+    # -- loops -------------------------------------------------------------------------------
 
     def request_stop(self) -> None:
         """Hand back (or abort before OFFBOARD) at the next step."""
         self.stop_requested = True
+
+    def close(self) -> None:
+        if self.flight_log is not None:
+            self.flight_log.close()
 
     def run(self, *, stop: Callable[[], bool] = lambda: False, timeout_s: float | None = None,
             clock: Callable[[], float] = time.monotonic) -> Phase:
@@ -341,6 +556,80 @@ class Companion:
             self._log(f"companion: {late} of {self.steps} steps late by more than {dt:g} s")
         return self.phase
 
+    def run_lockstep(self, *, stop: Callable[[], bool] = lambda: False,
+                     stall_s: float = 5.0, wall: Callable[[], float] = time.monotonic) -> Phase:
+        """Step once per autopilot tick: the plant (``sitl-plant --lockstep-peer``) sends
+        TIMESYNC(tc1 = 0, ts1 = its time in ns) after each control step's telemetry and waits
+        for our answer (TIMESYNC tc1 ≠ 0, ts1 echoed), sent after this step's setpoints. Our
+        clock is then the autopilot's (deterministic runs). A tick repeated (the plant resends
+        while waiting for us) is answered again but not stepped. No tick for ``stall_s`` of
+        wall time (the plant stopped or died): the clock goes on with the wall clock from the
+        last tick, so the heartbeat timeout and the handback rules apply as in real time."""
+        self._lockstep = True
+        conn = self.link.conn
+        target = self.link.target
+        buf: list[ReceivedMessage] = []
+        last_tick: float | None = None
+        last_wall = wall()
+        next_free = -math.inf
+        next_hello = -math.inf
+        dt = self.config.dt_s
+        while not self.finished:
+            if last_tick is None and wall() >= next_hello:
+                # a router's udpin endpoint learns us only when we speak first
+                conn.send(M.MAVLink_heartbeat_message(
+                    M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                    M.MAV_STATE_ACTIVE, 3))
+                next_hello = wall() + 1.0
+            if stop() and not self.stop_requested:
+                self.request_stop()
+            if self.stop_requested and self.machine is None:
+                break
+            fds = conn.transport.filenos()
+            if fds:
+                select.select(fds, [], [], 0.02)
+            rms = conn.poll(0.0)
+            ticks: list[int] = []
+            for rm in rms:
+                msg = rm.msg
+                if (msg.get_msgId() == _ID_TIMESYNC and msg.tc1 == 0
+                        and (rm.system_id, rm.component_id) == target):
+                    ticks.append(int(msg.ts1))
+                else:
+                    buf.append(rm)
+            now_w = wall()
+            if ticks:
+                t = ticks[-1] * 1e-9
+                if last_tick is None or t > last_tick:
+                    if last_tick is None:
+                        # what came before the first tick (the plant waiting for us, its
+                        # clock not started: its heartbeats meanwhile) is heard or not
+                        # depending on start-up timing, so it is not heard at all
+                        buf = []
+                    self._tick_s = max(t, self._tick_s)
+                    self.step(self._tick_s, buf)
+                    buf = []
+                    last_tick = t
+                for ts1 in dict.fromkeys(ticks):
+                    conn.send(M.MAVLink_timesync_message(max(1, round(self._tick_s * 1e9)),
+                                                         ts1))
+                last_wall = now_w
+            elif last_tick is not None and now_w - last_wall > stall_s:
+                now = last_tick + (now_w - last_wall)
+                if now >= next_free:
+                    self._tick_s = max(now, self._tick_s)
+                    self.step(self._tick_s, buf)
+                    buf = []
+                    next_free = now + dt
+        return self.phase
+
+
+_PHASES = tuple(p.value for p in Phase)
+
+
+def _source(msg: Any) -> tuple[int, int]:
+    return msg.get_srcSystem(), msg.get_srcComponent()
+
 
 # ------------------------------------------------------------------------------------------
 # CLI
@@ -349,27 +638,63 @@ class Companion:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion", description=(
-        "Fly the paper's helix in OFFBOARD over MAVLink: EKF + NDOB (or PID) on the companion."))
+        "Fly a trajectory in OFFBOARD over MAVLink: EKF + NDOB (or PID) on the companion."))
     p.add_argument("--connect", required=True, metavar="URL",
                    help="autopilot link, e.g. udpin://127.0.0.1:14030 (sitl-plant --onboard)")
     p.add_argument("--mode", choices=MODES, default="motors")
     p.add_argument("--controller", choices=CONTROLLERS, default="ndob")
+    p.add_argument("--trajectory", default="helix", metavar="helix|mission|FILE.toml",
+                   help="the paper's helix placed above the vehicle (default), the mission "
+                        "uploaded to the autopilot (minimum-snap through its waypoints), or "
+                        "a file's [trajectory] table (absolute local NED; a scenario file)")
+    p.add_argument("--gains", default=None, metavar="FILE.toml",
+                   help="[controller.ndob] / [controller.pid] gains (e.g. a scenario file)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="fly the helix S seconds, then hand back (default: until Ctrl-C)")
+                   help="fly S seconds, then hand back (default: a mission's length, else "
+                        "until Ctrl-C)")
+    p.add_argument("--start-at", type=float, default=None, metavar="S",
+                   help="start the trajectory at this autopilot time (s since its boot), "
+                        "holding its start until then")
     p.add_argument("--handback", choices=("hold", "land"), default="hold")
+    p.add_argument("--speed", type=float, default=1.0, metavar="M_S",
+                   help="mission cruise speed limit (default 1 m/s)")
     p.add_argument("--airframe", default="octo_x")
+    p.add_argument("--lockstep", action="store_true",
+                   help="step on the plant's TIMESYNC ticks (sitl-plant --lockstep-peer)")
+    p.add_argument("--log", type=Path, default=None, metavar="CSV",
+                   help="flight log, one row per control step, written as it goes")
     return p
+
+
+def config_from_args(args: argparse.Namespace) -> CompanionConfig:
+    """The CompanionConfig the command line asks for (ConfigError on bad values)."""
+    for name in ("duration", "start_at", "speed"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v >= 0.0):
+            raise ConfigError(f"--{name.replace('_', '-')} {v!r}: must be a finite number ≥ 0")
+    if args.duration is not None and args.duration <= 0.0:
+        raise ConfigError(f"--duration {args.duration!r}: must be > 0 s")
+    kw: dict[str, Any] = {}
+    if args.gains is not None:
+        plan = load_flight_plan(args.gains)
+        kw.update(ndob_gains=plan.ndob, pid_gains=plan.pid)
+    if args.trajectory in ("helix", "mission"):
+        kw["trajectory_source"] = args.trajectory
+    else:
+        plan = load_flight_plan(args.trajectory)
+        if plan.trajectory is None:
+            raise ConfigError(f"{plan.source}: no [trajectory] table to fly")
+        kw.update(trajectory=plan.trajectory, trajectory_source="given")
+    return CompanionConfig(mode=args.mode, controller=args.controller, airframe=args.airframe,
+                           duration_s=args.duration, start_at_s=args.start_at,
+                           mission_speed_m_s=args.speed,
+                           handback=Mode.HOLD if args.handback == "hold" else Mode.LAND, **kw)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        cfg = CompanionConfig(mode=args.mode, controller=args.controller,
-                              airframe=args.airframe, duration_s=args.duration,
-                              handback=Mode.HOLD if args.handback == "hold" else Mode.LAND)
-        if cfg.duration_s is not None and not (math.isfinite(cfg.duration_s)
-                                               and cfg.duration_s > 0.0):
-            raise ConfigError(f"--duration {cfg.duration_s!r}: must be > 0 s")
+        cfg = config_from_args(args)
         transport = open_transport(args.connect)
     except (ConfigError, TransportError, ValueError) as exc:
         print(f"companion: {exc}", file=sys.stderr)
@@ -380,15 +705,22 @@ def main(argv: list[str] | None = None) -> int:
         flag["stop"] = True
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    comp: Companion | None = None
     try:
-        comp = Companion(transport, cfg)
-        comp._log(f"companion: {args.connect}, mode {cfg.mode}, controller {cfg.controller}")
-        phase = comp.run(stop=lambda: flag["stop"])
+        comp = Companion(transport, cfg, log_path=args.log)
+        comp._log(f"companion: {args.connect}, mode {cfg.mode}, controller {cfg.controller}, "
+                  f"trajectory {args.trajectory}" + (", lockstep" if args.lockstep else ""))
+        if args.lockstep:
+            phase = comp.run_lockstep(stop=lambda: flag["stop"])
+        else:
+            phase = comp.run(stop=lambda: flag["stop"])
     finally:
+        if comp is not None:
+            comp.close()
         transport.close()
         for s, h in old.items():
             signal.signal(s, h)
-    reason = comp.state.reason if comp.state is not None else "not connected"
+    reason = comp.state.reason if comp.state is not None else (comp.fatal or "not connected")
     comp._log(f"companion: {phase.value}" + (f" ({reason})" if reason else ""))
     if phase is Phase.DONE or (flag["stop"] and (comp.machine is None or reason == "stopped")):
         return 0

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
+from companion.params import ConfigError
 from companion.types import TrajectoryPoint
 
 
@@ -86,3 +88,37 @@ class Line:
         pos = p0 + v * (T * 0.5 + (t_s - T))
         z = np.zeros(3)
         return TrajectoryPoint(pos, v.copy(), z, z.copy(), self.yaw_rad)
+
+
+TRAJECTORY_TYPES: dict[str, type] = {"helix": Helix, "hover": Hover, "line": Line}
+
+
+def trajectory_from_table(t: Mapping[str, Any], source: str) -> Trajectory:
+    """A trajectory from a TOML ``[trajectory]`` table (``type`` = helix | hover | line, the
+    other keys the dataclass's fields; vectors as 3 numbers). Raises ConfigError naming
+    ``source``, the field and what is allowed."""
+    kind = t.get("type", "helix")
+    if kind not in TRAJECTORY_TYPES:
+        raise ConfigError(f"{source}: [trajectory].type = {kind!r}: must be one of "
+                          f"{sorted(TRAJECTORY_TYPES)}")
+    cls = TRAJECTORY_TYPES[kind]
+    kwargs: dict[str, Any] = {}
+    names = set(cls.__dataclass_fields__)
+    for k, v in t.items():
+        if k == "type":
+            continue
+        if k not in names:
+            raise ConfigError(f"{source}: [trajectory].{k}: unknown for type {kind!r}; "
+                              f"allowed: {', '.join(sorted(names))}")
+        if isinstance(v, list):
+            if len(v) != 3 or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                                      and math.isfinite(x) for x in v):
+                raise ConfigError(f"{source}: [trajectory].{k}: expected 3 finite numbers")
+            kwargs[k] = tuple(float(x) for x in v)
+        elif isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+            kwargs[k] = float(v)
+        else:
+            raise ConfigError(f"{source}: [trajectory].{k}: expected a number, got {v!r}")
+    if kind == "line" and kwargs.get("ramp_s", 2.0) <= 0:
+        raise ConfigError(f"{source}: [trajectory].ramp_s: must be > 0")
+    return cls(**kwargs)

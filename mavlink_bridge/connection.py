@@ -27,9 +27,20 @@ Datagram transports (UDP, memory) carry whole frames: a frame cut by the end of 
 counted as truncated, never completed from the next datagram. Stream transports (TCP,
 serial) keep the incomplete tail for the next read.
 
-Signing is not implemented yet but not precluded: ``connection.mav.signing`` is pymavlink's
-``MAVLinkSigning``; with a ``secret_key`` set, outgoing frames are signed by ``pack`` and
-``decode`` rejects bad signatures (counted in ``stats.signature_errors``).
+Signing (``signing=``, a :class:`~mavlink_bridge.signing.SigningConfig`): every frame sent
+is signed (MAVLink 2; ``force_mavlink1`` frames cannot be); a received frame with a wrong
+signature is rejected, an unsigned one too when the config requires signing (unless its id is
+in ``allow_unsigned``), and a validly signed one whose timestamp is not newer than the last of
+its stream (link id, system id, component id) is a replay and dropped. The checks are made
+here, not by pymavlink's ``check_signature``, which records a stream's timestamp *before*
+checking the signature (so one forged frame with a far-future timestamp would make every
+genuine frame after it look replayed). Rejections are counted by reason in
+``stats.signing`` (each frame once) and, for bad signatures and unsigned frames, also in
+``stats.signature_errors``. Without a config, ``connection.mav.signing`` is pymavlink's own
+``MAVLinkSigning`` and works as in pymavlink (``secret_key`` set: ``decode`` checks).
+
+``allow_sources`` (:class:`~mavlink_bridge.signing.SourceAllowList`): commands from system
+ids not on the list are dropped before delivery and counted in ``stats.filtered`` (by id).
 """
 
 from __future__ import annotations
@@ -44,6 +55,13 @@ from typing import Any
 from pymavlink.dialects.v20 import common as _common
 
 from companion.params import ConfigError
+from mavlink_bridge.signing import (
+    NEW_STREAM_WINDOW,
+    SigningConfig,
+    SigningStats,
+    SourceAllowList,
+    signing_timestamp,
+)
 from mavlink_bridge.transport import Peer, Transport
 
 MavMessage = Any  # a pymavlink MAVLink_message of the connection's dialect
@@ -58,7 +76,7 @@ _CRC_LEN = 2
 _REORDER_WINDOW = 128  # a sequence number up to this far behind the newest is "late", not new
 
 # reasons a candidate frame is rejected
-_BAD, _CRC, _SIGNATURE = 1, 2, 3
+_BAD, _CRC, _SIGNATURE, _UNSIGNED = 1, 2, 3, 4
 # _resync results that are not an index
 _NONE, _WAIT = -1, -2
 
@@ -143,7 +161,9 @@ class ConnectionStats:
     in a peer's pending buffer. Each rejected candidate frame is one event in ``crc_errors``,
     ``bad_frames`` (truncated, bad length or flags, or a false start in noise) or
     ``signature_errors``; ``unknown_ids`` counts well-formed frames with an id the dialect
-    lacks (discarded unless ``accept_unknown``).
+    lacks (discarded unless ``accept_unknown``). ``signing``: signing counters by reason
+    (replays are valid frames, dropped at delivery); ``filtered``: frames dropped by the
+    source allow-list, by system id.
     """
 
     messages_in: Counter[str] = field(default_factory=Counter)
@@ -154,6 +174,8 @@ class ConnectionStats:
     signature_errors: int = 0
     unknown_ids: int = 0
     sources: dict[tuple[Peer, int, int], SourceStats] = field(default_factory=dict)
+    signing: SigningStats = field(default_factory=SigningStats)
+    filtered: Counter[int] = field(default_factory=Counter)
 
     @property
     def received(self) -> int:
@@ -238,6 +260,11 @@ class MavConnection:
     received messages (monotonic seconds). The sequence number is one counter for the link,
     as in pymavlink: a peer reached with :meth:`send_to` only makes the others see a gap.
     Not thread-safe: one loop owns a connection and its transport.
+
+    ``signing`` / ``allow_sources``: see the module docstring; ``signing_clock`` is the Unix
+    time (s) the signing timestamps come from (wall clock: timestamps must keep increasing
+    across restarts, so never a simulation clock that restarts at 0); ``log`` receives a line
+    for the first signing or allow-list rejection of each kind per source, then every 1000th.
     """
 
     def __init__(
@@ -249,6 +276,10 @@ class MavConnection:
         dialect: ModuleType = _common,
         clock: Callable[[], float] = time.monotonic,
         accept_unknown: bool = False,
+        signing: SigningConfig | None = None,
+        allow_sources: SourceAllowList | None = None,
+        signing_clock: Callable[[], float] = time.time,
+        log: Callable[[str], None] | None = None,
     ) -> None:
         _check_dialect(dialect)
         _check_id("system_id", system_id)
@@ -263,6 +294,18 @@ class MavConnection:
         self._mav_error = dialect.MAVError
         self._unknown = dialect.MAVLink_unknown
         self._streams: dict[Peer, bytearray] = {}  # stream transports: pending bytes per peer
+        self.signing = signing
+        self.allow_sources = allow_sources
+        self._signing_clock = signing_clock
+        self._log = log
+        self._rejects: Counter[tuple[str, int]] = Counter()  # (reason, sysid): for the log
+        self._sign_streams: dict[tuple[int, int, int], int] = {}  # last timestamp per stream
+        self._rx = self._mav  # decoder: pymavlink's own signing checks unless we make them
+        if signing is not None:
+            self._rx = dialect.MAVLink(None)  # no key: it only skips the signature block
+            sg = self._mav.signing
+            sg.secret_key, sg.link_id, sg.sign_outgoing = signing.key, signing.link_id, True
+            sg.timestamp = signing_timestamp(signing_clock())
 
     @property
     def mav(self) -> Any:
@@ -281,6 +324,11 @@ class MavConnection:
     def encode(self, msg: MavMessage, *, force_mavlink1: bool = False) -> bytes:
         """Pack ``msg`` with this connection's ids and next sequence number (consumes it)."""
         mav = self._mav
+        if self.signing is not None and not force_mavlink1:
+            now = signing_timestamp(self._signing_clock())
+            if now > mav.signing.timestamp:  # else keep counting up from the last one sent
+                mav.signing.timestamp = now
+            self.stats.signing.signed_out += 1
         data = msg.pack(mav, force_mavlink1=force_mavlink1)
         mav.seq = (mav.seq + 1) & 0xFF
         mav.total_packets_sent += 1
@@ -360,7 +408,10 @@ class MavConnection:
         if buf[i] == _V2 and buf[i + 2] & ~_SIGNED:
             return None, _BAD  # an incompatibility flag we do not implement
         try:
-            return self._mav.decode(buf[i : i + flen]), 0
+            msg = self._rx.decode(buf[i : i + flen])
+            if self.signing is None:
+                return msg, 0
+            return self._check_signed(msg, buf, i, flen)
         except self._mav_error as exc:
             text = str(exc)
             if "CRC" in text:
@@ -370,6 +421,26 @@ class MavConnection:
             return None, _BAD
         except Exception:  # noqa: BLE001 - hostile bytes must never crash the link
             return None, _BAD
+
+    def _check_signed(
+        self, msg: MavMessage, buf: bytearray, i: int, flen: int
+    ) -> tuple[MavMessage | None, int]:
+        """Stateless signing checks of a decoded frame (the replay check is at delivery)."""
+        cfg = self.signing
+        assert cfg is not None
+        if buf[i] == _V2 and buf[i + 2] & _SIGNED:
+            end = i + flen
+            if cfg.signature(buf[i : end - 6]) != buf[end - 6 : end]:
+                return None, _SIGNATURE
+            return msg, 0
+        if cfg.require and msg.get_msgId() not in cfg.allow_unsigned:
+            return None, _UNSIGNED
+        return msg, 0
+
+    def _reject(self, reason: str, sysid: int, detail: str) -> None:
+        n = self._rejects[reason, sysid] = self._rejects[reason, sysid] + 1
+        if self._log is not None and (n == 1 or n % 1000 == 0):
+            self._log(f"mavlink: {reason} from system {sysid} dropped ({detail}; {n} so far)")
 
     def _resync(
         self, buf: bytearray, lo: int, hi: int, n: int, final: bool
@@ -463,8 +534,15 @@ class MavConnection:
             if p == _NONE:  # one whole corrupted frame
                 if reason == _CRC:
                     stats.crc_errors += 1
-                elif reason == _SIGNATURE:
+                elif reason == _SIGNATURE or reason == _UNSIGNED:
                     stats.signature_errors += 1
+                    sysid = buf[i + 5] if buf[i] == _V2 else buf[i + 3]
+                    if reason == _SIGNATURE:
+                        stats.signing.bad_signature += 1
+                        self._reject("bad signature", sysid, "wrong key or altered frame")
+                    else:
+                        stats.signing.unsigned += 1
+                        self._reject("unsigned frame", sysid, "signing is required")
                 else:
                     stats.bad_frames += 1
                 stats.bytes_discarded += flen
@@ -486,6 +564,10 @@ class MavConnection:
         out: list[ReceivedMessage],
     ) -> None:
         header = msg.get_header()
+        if self.signing is not None or self.allow_sources is not None:
+            if not self._admit(msg, buf, i, end):
+                self.stats.bytes_discarded += end - i
+                return
         key = (peer, header.srcSystem, header.srcComponent)
         src = self.stats.sources.get(key)
         if src is None:
@@ -493,3 +575,35 @@ class MavConnection:
         src.update(header.seq)
         self.stats.messages_in[msg.get_type()] += 1
         out.append(ReceivedMessage(msg, peer, now, bytes(buf[i:end])))
+
+    def _admit(self, msg: MavMessage, buf: bytearray, i: int, end: int) -> bool:
+        """Replay check of a signed frame (records its timestamp), then the allow-list."""
+        stats = self.stats
+        v2 = buf[i] == _V2
+        # ids from the frame itself: pymavlink leaves them 0 in an unknown-id message's header
+        sysid = buf[i + 5] if v2 else buf[i + 3]
+        if self.signing is not None:
+            if v2 and buf[i + 2] & _SIGNED:
+                link_id = buf[end - 13]
+                ts = int.from_bytes(buf[end - 12 : end - 6], "little")
+                stream = (link_id, sysid, buf[i + 6])
+                last = self._sign_streams.get(stream)
+                own = self._mav.signing
+                if (ts <= last) if last is not None else (ts + NEW_STREAM_WINDOW < own.timestamp):
+                    stats.signing.replayed += 1
+                    self._reject("replayed frame", sysid, f"link {link_id} timestamp {ts} "
+                                 + (f"not after {last}" if last is not None else "too old"))
+                    return False
+                self._sign_streams[stream] = ts
+                if ts > own.timestamp:
+                    own.timestamp = ts  # as pymavlink: never sign with an older timestamp
+                stats.signing.signed_in += 1
+                msg._signed, msg._link_id = True, link_id  # as pymavlink's decode marks it
+            else:
+                stats.signing.unsigned_in += 1
+        allow = self.allow_sources
+        if allow is not None and not allow.admits(msg.get_msgId(), sysid):
+            stats.filtered[sysid] += 1
+            self._reject("command", sysid, f"{msg.get_type()}: system id not on the allow-list")
+            return False
+        return True

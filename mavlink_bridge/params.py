@@ -382,9 +382,10 @@ class ParamServer:
         if (ts != 0 and ts != self.sysid) or (tc != 0 and tc != self.compid):
             return _NOTHING
         if mid == _ID_PARAM_REQUEST_LIST:
+            if self._list_next is None:  # a repeated request restarts the list but does not
+                self._tokens = float(self._burst)  # refill the bucket: a flood of requests
+                self._last_s = now_s  # gets no more than list_rate_hz answers
             self._list_next = 0
-            self._tokens = float(self._burst)
-            self._last_s = now_s
             return ParamResult(tuple(self._drain(now_s)))
         if mid == _ID_PARAM_REQUEST_READ:
             return self._read(msg)

@@ -25,9 +25,9 @@ message id are read from the raw header (pymavlink leaves them unset for unknown
 
 De-duplication: a frame whose exact bytes (header with sequence number, ids, payload, CRC,
 signature) arrived within the last ``dedup_window_s`` — over another link, or duplicated by the
-network — is dropped and counted. The window must stay shorter than the time a sender needs to
-wrap its 8-bit sequence number (256 frames), or an identical periodic frame would be eaten:
-0.2 s allows up to 1280 frames/s per sender.
+network — is dropped and counted, unless the sender has sent 256 other frames since (its 8-bit
+sequence number wrapped, so an identical periodic frame is a new one: a static message at a
+high rate, as in a lockstep simulation running faster than real time).
 
 Impairment: :class:`ImpairedTransport` wraps any transport so that what it *sends* is lost,
 delayed, duplicated or reordered with a seeded generator, as
@@ -396,7 +396,8 @@ class Router:
         self._routes: dict[tuple[int, int], dict[int, dict[Peer, None]]] = {}
         # sysid -> {link index: {peer: None}} (ordered sets)
         self._systems: dict[int, dict[int, dict[Peer, None]]] = {}
-        self._seen: dict[bytes, float] = {}
+        self._seen: dict[bytes, tuple[float, int]] = {}  # frame → (time, sender's count)
+        self._frames_from: dict[tuple[int, int], int] = {}  # frames forwarded per source
         self._seen_order: deque[tuple[float, bytes]] = deque()
         self._impaired = [
             (i, link.transport)
@@ -445,13 +446,17 @@ class Router:
         if window > 0.0:
             now = self._clock()
             seen = self._seen
-            t = seen.get(raw)
-            if t is not None and now - t <= window:
+            n = self._frames_from.get(key, 0)
+            prev = seen.get(raw)
+            # a copy, unless the sender has since sent 256 other frames (its sequence number
+            # wrapped: an identical periodic frame, e.g. a static message at a high rate)
+            if prev is not None and now - prev[0] <= window and n - prev[1] < 256:
                 counters.duplicates += 1
                 self.duplicates += 1
                 return 0
+            self._frames_from[key] = n + 1
             self._expire_seen(now - window)
-            seen[raw] = now
+            seen[raw] = (now, n)
             self._seen_order.append((now, raw))
 
         kind = self._targets.get(msgid, _NO_TARGET)
@@ -528,7 +533,8 @@ class Router:
         order, seen = self._seen_order, self._seen
         while order and order[0][0] < horizon_s:
             t, raw = order.popleft()
-            if seen.get(raw) == t:
+            prev = seen.get(raw)
+            if prev is not None and prev[0] == t:
                 del seen[raw]
 
     # -- the loop --------------------------------------------------------------------------

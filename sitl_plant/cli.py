@@ -23,7 +23,14 @@ def _parser() -> argparse.ArgumentParser:
         description="Fly a scenario on the SITL octocopter with the NDOB and/or PID controller.",
     )
     p.add_argument("--inproc", action="store_true",
-                   help="run plant, EKF and controller in one process, in lockstep")
+                   help="run plant, EKF and controller in one process, in lockstep (default: "
+                        "sitl-plant, mavlink-bridge and companion as processes on MAVLink)")
+    p.add_argument("--mode", choices=("motors", "attitude"), default="motors",
+                   help="MAVLink runs: what the companion's NDOB sends — the eight rotor "
+                        "commands, or attitude + thrust into the autopilot's attitude loop")
+    p.add_argument("--realtime", action="store_true",
+                   help="MAVLink runs on the wall clock (not lockstep); the bridge also serves "
+                        "a ground station on udp 14550 to watch")
     p.add_argument("--scenario", default="paper", help="shipped scenario name or a .toml path")
     p.add_argument("--controller", default="ndob,pid",
                    help="comma-separated controllers to fly: ndob, pid (default: both)")
@@ -36,12 +43,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if not args.inproc:
-        print("sitl-flight: only --inproc is available so far (the MAVLink multi-process run "
-              "comes with the companion/bridge processes)", file=sys.stderr)
+    if args.inproc and (args.realtime or args.mode != "motors"):
+        print("sitl-flight: --realtime and --mode are for MAVLink runs (without --inproc)",
+              file=sys.stderr)
         return 2
     # Imports here keep `--help` fast and free of numpy/scipy start-up.
-    from sitl_plant.metrics import format_table
     from sitl_plant.runner import CONTROLLERS, run_inproc
     from sitl_plant.scenario import load_scenario
 
@@ -62,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     seed = scenario.run.seed if args.seed is None else args.seed
+    if not args.inproc:
+        return _mavlink_main(args, scenario, names, out, seed)
     results = {}
     for name in names:
         bar = None
@@ -91,9 +99,17 @@ def main(argv: list[str] | None = None) -> int:
         "source": scenario.source,
         "runs": [r.as_json() for r in runs],
     })
-    table = format_table(runs, scenario.metrics,
-                         f"Scenario {scenario.name!r} (seed {seed}, {scenario.actuators} "
-                         f"actuators, EKF {'on' if scenario.estimator_enabled else 'off'})")
+    return _report(args, scenario, results, out,
+                   f"Scenario {scenario.name!r} (seed {seed}, {scenario.actuators} "
+                   f"actuators, EKF {'on' if scenario.estimator_enabled else 'off'})")
+
+
+def _report(args: argparse.Namespace, scenario: Any, results: dict[str, Any], out: Path,
+            title: str) -> int:
+    """The table (printed and in table.txt) and the plots of ``results`` (by controller)."""
+    from sitl_plant.metrics import format_table
+
+    table = format_table([r.metrics for r in results.values()], scenario.metrics, title)
     (out / "table.txt").write_text(table + "\n", encoding="utf-8")
     if not args.no_plots:
         from sitl_plant.plots import plot_runs
@@ -103,6 +119,37 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"\nrun folder: {out}")
     return 0
+
+
+def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out: Path,
+                  seed: int) -> int:
+    from sitl_plant.flight import FlightError, fly_mavlink
+
+    results = {}
+    for name in names:
+        print(f"sitl-flight: {scenario.name}/{name} over MAVLink "
+              f"({'real time' if args.realtime else 'lockstep'}) ...", file=sys.stderr,
+              flush=True)
+        try:
+            results[name] = fly_mavlink(scenario, name, out / name, mode=args.mode, seed=seed,
+                                        realtime=args.realtime)
+        except FlightError as exc:
+            print(f"sitl-flight: {name}: {exc}", file=sys.stderr)
+            return 1
+    write_json_atomic(out / "metrics.json", {
+        "scenario": scenario.name,
+        "transport": "mavlink",
+        "lockstep": not args.realtime,
+        "seed": seed,
+        "source": scenario.source,
+        "runs": [{**r.metrics.as_json(), "companion_mode": r.mode,
+                  "tlog": str((r.folder / "flight.tlog").relative_to(out)),
+                  "exit_codes": r.exit_codes} for r in results.values()],
+    })
+    modes = ", ".join(f"{n}: {r.mode}" for n, r in results.items())
+    return _report(args, scenario, results, out,
+                   f"Scenario {scenario.name!r} over MAVLink (seed {seed}, "
+                   f"{'real time' if args.realtime else 'lockstep'}; companion sends {modes})")
 
 
 if __name__ == "__main__":

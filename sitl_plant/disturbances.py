@@ -27,6 +27,7 @@ vector per model (writing into it raises, rather than corrupting later samples).
 
 from __future__ import annotations
 
+import array
 import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -269,6 +270,9 @@ class PaperProfile:
         self._noise_e = np.ascontiguousarray(noise[:, 3:])
         self._noise_p.flags.writeable = False
         self._noise_e.flags.writeable = False
+        # The same values, flat, read back as Python floats (8 bytes each): the hot path adds
+        # scalars, not 3-vectors.
+        self._noise_flat = array.array("d", noise.ravel().tolist()) if self._has_noise else None
         self._zero = _zero3()
         self._literal = cfg.reading == "literal"
 
@@ -290,8 +294,35 @@ class PaperProfile:
 
     def sample(self, t_s: float) -> ExternalInputs:
         """External inputs at ``t_s`` (s): see the class docstring for fields and units."""
-        k = self._index(t_s)
-        s1, c1, s2, c2 = self._trig(t_s)
+        px, py, pz, ex, ey, ez = self._profile(t_s)
+        d_p = np.array((px, py, pz))
+        d_e = np.array((ex, ey, ez))
+        z = self._zero
+        if self._literal:
+            return ExternalInputs(force_ned_n=d_p, accel_ned_m_s2=z, force_frd_n=z,
+                                  torque_frd_nm=d_e, ang_accel_frd_rad_s2=z, wind_ned_m_s=z)
+        return ExternalInputs(force_ned_n=z, accel_ned_m_s2=d_p, force_frd_n=z,
+                              torque_frd_nm=z, ang_accel_frd_rad_s2=d_e, wind_ned_m_s=z)
+
+    def sample_values(self, t_s: float) -> tuple[float, ...]:
+        """``sample(t_s).values()`` without building the arrays (the simulation's hot path)."""
+        px, py, pz, ex, ey, ez = self._profile(t_s)
+        if self._literal:
+            return (px, py, pz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, ex, ey, ez, 0.0, 0.0, 0.0,
+                    0.0, 0.0, 0.0)
+        return (0.0, 0.0, 0.0, px, py, pz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, ex, ey, ez,
+                0.0, 0.0, 0.0)
+
+    def _profile(self, t_s: float) -> tuple[float, float, float, float, float, float]:
+        """(d_p (3), d_η (3)) at ``t_s``, as floats."""
+        if t_s < 0.0:
+            raise ValueError(f"t_s must be ≥ 0, got {t_s!r}")
+        k = int(t_s * self._inv_ts + _GRID_EPS)  # = _index(t_s), inlined: hot path
+        if k > self._n_last:
+            k = self._n_last
+        a = PAPER_SLOW_RAD_S * t_s
+        b = PAPER_FAST_RAD_S * t_s
+        s1, c1, s2, c2 = math.sin(a), math.cos(a), math.sin(b), math.cos(b)
         p, e = self._cp, self._ce
         px = p[0] * s1 + p[1] * c1 + p[2] * s2 + p[3] * c2
         py = p[4] * s1 + p[5] * c1 + p[6] * s2 + p[7] * c2
@@ -307,17 +338,15 @@ class PaperProfile:
             ex += se[0]
             ey += se[1]
             ez += se[2]
-        d_p = np.array((px, py, pz))
-        d_e = np.array((ex, ey, ez))
-        if self._has_noise:
-            d_p += self._noise_p[k]
-            d_e += self._noise_e[k]
-        z = self._zero
-        if self._literal:
-            return ExternalInputs(force_ned_n=d_p, accel_ned_m_s2=z, force_frd_n=z,
-                                  torque_frd_nm=d_e, ang_accel_frd_rad_s2=z, wind_ned_m_s=z)
-        return ExternalInputs(force_ned_n=z, accel_ned_m_s2=d_p, force_frd_n=z,
-                              torque_frd_nm=z, ang_accel_frd_rad_s2=d_e, wind_ned_m_s=z)
+        if self._noise_flat is not None:
+            n1, n2, n3, n4, n5, n6 = self._noise_flat[6 * k:6 * k + 6]
+            px += n1
+            py += n2
+            pz += n3
+            ex += n4
+            ey += n5
+            ez += n6
+        return px, py, pz, ex, ey, ez
 
     def components(self, t_s: float) -> PaperComponents:
         """The sinusoid, noise and step parts of :meth:`sample` (not on the hot path)."""

@@ -61,7 +61,7 @@ class RunLog:
             self._fh.write(",".join(columns) + "\n")
             self._fh.flush()
 
-    def append(self, row: np.ndarray) -> None:
+    def append(self, row: np.ndarray | list[float]) -> None:
         if self._n == self._data.shape[0]:
             self._data = np.concatenate([self._data, np.empty_like(self._data)])
         self._data[self._n] = row

@@ -17,9 +17,31 @@ reaction-torque effects of spinning up) is neglected. The ``ideal`` model applie
 commanded wrench directly, without limits, as the paper does.
 
 Integration is fixed-step classic RK4 on ``(p, v, q, ω)``, then the quaternion is
-renormalised. The optional ground is a plane ``z = ground_z_m`` the vehicle cannot pass: the
-position is clamped, downward velocity zeroed, and horizontal velocity and body rates decay
-with :data:`GROUND_DAMPING_TAU_S` while in contact (a deliberately simple contact model).
+renormalised.
+
+Ground contact (optional plane ``z = ground_z_m``): a vehicle standing on its landing gear.
+A step that starts on the plane (``z ≥ ground_z_m``, not moving up) is a *contact* step if the
+non-contact vertical force (gravity + thrust + drag + external, NED, thrust averaged over the
+step with the RK4 weights) presses it down, i.e. the normal force ``N ≥ 0``; otherwise the
+vehicle lifts off and the step is free flight. In a contact step:
+
+* z is held at the plane, v_z = 0; roll and pitch are held level and the roll/pitch rates are
+  zero — the gear reacts any roll/pitch torque (simplification: the vehicle never tips over);
+* horizontally, Coulomb friction with :data:`GROUND_FRICTION_MU` for both static and kinetic
+  friction: at rest the vehicle stays put unless the horizontal force exceeds ``μ N``, then it
+  slides against ``μ N``; a sliding vehicle stops when friction would reverse its velocity;
+* yaw has the same friction law with the torque bound ``μ N r`` (``r`` =
+  :data:`GEAR_RADIUS_M`);
+* the motion within the step is integrated exactly for the step's constant forces.
+
+A free-flight step that ends at or below the plane is a *touch-down*: z is clamped, v_z and the
+roll/pitch rates are zeroed, the attitude levelled (yaw kept), and the contact impulse also
+takes up to ``μ Δv_z`` of horizontal speed (and the matching yaw rate). For contact and
+touch-down steps :class:`PlantOutput` reports the *mean* acceleration over the step,
+``(v_end − v_start)/dt``, and the specific force from it: the accelerometer sees the contact
+impulse (a landing at 1 m/s with dt = 1 ms reads a ~1000 m/s² spike) and, resting, reads
+exactly ``[0, 0, −g]`` whatever the rotor speeds below lift-off. Free-flight steps cost the
+same as without a ground.
 """
 
 from __future__ import annotations
@@ -38,8 +60,11 @@ from companion.types import ActuatorCommand, WrenchCommand
 
 ActuatorModel = Literal["rotors", "ideal"]
 
-# Time constant (s) with which horizontal velocity and body rates decay while on the ground.
-GROUND_DAMPING_TAU_S = 0.05
+# Coulomb friction coefficient of the landing gear on the ground, static = kinetic (rubber
+# feet on concrete/roof membrane are ~0.5-0.8; the lower end keeps sliding possible).
+GROUND_FRICTION_MU = 0.5
+# Lever arm (m) of the gear's friction about the yaw axis: yaw friction torque ≤ μ N r.
+GEAR_RADIUS_M = 0.3
 
 
 def _zeros3() -> np.ndarray:
@@ -147,9 +172,23 @@ class ExternalInputs:
             wind_ned_m_s=self.wind_ned_m_s + other.wind_ned_m_s,
         )
 
+    def values(self) -> tuple[float, ...]:
+        """The 18 components as Python floats, fields in declaration order (for
+        :meth:`Plant.check_external`)."""
+        return (*self.force_ned_n.tolist(), *self.accel_ned_m_s2.tolist(),
+                *self.force_frd_n.tolist(), *self.torque_frd_nm.tolist(),
+                *self.ang_accel_frd_rad_s2.tolist(), *self.wind_ned_m_s.tolist())
+
+    @classmethod
+    def from_values(cls, v: tuple[float, ...]) -> ExternalInputs:
+        """Inverse of :meth:`values` (fresh arrays)."""
+        return cls(np.array(v[0:3]), np.array(v[3:6]), np.array(v[6:9]), np.array(v[9:12]),
+                   np.array(v[12:15]), np.array(v[15:18]))
+
 
 _EXT_FIELDS = ("force_ned_n", "accel_ned_m_s2", "force_frd_n", "torque_frd_nm",
                "ang_accel_frd_rad_s2", "wind_ned_m_s")
+ZERO_EXTERNAL_VALUES = (0.0,) * 18  # ExternalInputs.zero().values()
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,7 +222,7 @@ class Plant:
 
     __slots__ = ("_airframe", "_actuators", "_ground_z_m", "_n", "_m", "_inv_m", "_j",
                  "_inv_j", "_gyro", "_clin", "_cquad", "_eff", "_wmin", "_wmax", "_tau_up",
-                 "_tau_down", "_deriv")
+                 "_tau_down", "_deriv", "_yaw_arm", "_eff_cols", "_lag")
 
     def __init__(self, airframe: Airframe, actuators: ActuatorModel = "rotors",
                  ground_z_m: float | None = None) -> None:
@@ -211,11 +250,16 @@ class Plant:
         self._clin = tuple(float(c) / m for c in airframe.drag_linear_n_per_m_s)
         self._cquad = tuple(float(c) / m for c in airframe.drag_quadratic_n_per_m2_s2)
         self._eff = np.array(airframe.effectiveness, dtype=float)  # (4, N)
+        # Per rotor (∂f, ∂τx, ∂τy, ∂τz)/∂ω², for the scalar loop of _rotor_stages.
+        self._eff_cols = tuple(tuple(col) for col in self._eff.T.tolist())
+        self._lag = (math.nan, 0.0, 0.0, 0.0, 0.0)  # (h, lag factors) of the last step size
         self._wmin = float(airframe.omega_min_rad_s)
         self._wmax = float(airframe.omega_max_rad_s)
         self._tau_up = float(airframe.tau_up_s)
         self._tau_down = float(airframe.tau_down_s)
         self._deriv = _make_derivative(self._clin, self._cquad, self._gyro)
+        # Yaw-rate change per unit of normal specific force through the gear's friction arm.
+        self._yaw_arm = m * GEAR_RADIUS_M / jz
 
     @property
     def airframe(self) -> Airframe:
@@ -246,52 +290,126 @@ class Plant:
         Raises ValueError if ``dt_s`` is not positive and finite, or ``cmd``/``ext`` contain
         NaN/Inf (nothing non-finite ever reaches the state).
         """
+        new_state, pending = self.step_deferred(state, cmd, ext, dt_s)
+        return new_state, self.output_of(pending)
+
+    def output_of(self, pending: tuple) -> PlantOutput:
+        """The :class:`PlantOutput` of a :meth:`step_deferred` step (pure; same result as
+        :meth:`step`'s)."""
+        if pending[0]:
+            return self._finish_output(*pending[1])
+        return self._output(*pending[1])
+
+    def step_deferred(self, state: RigidBodyState, cmd: ActuatorCommand, ext: ExternalInputs,
+                      dt_s: float) -> tuple[RigidBodyState, tuple]:
+        """:meth:`step` without building the output: returns the new state and an opaque
+        ``pending`` tuple for :meth:`output_of`. For callers that need the output only at
+        some steps (sensors sample at a fraction of the physics rate): it saves ~3 µs."""
+        y0, w0 = self.flatten(state)
+        y, w, pending = self.flat_step(y0, w0, self.check_command(cmd),
+                                       self._ext_constants(ext), dt_s)
+        rotors = state.rotor_omega_rad_s if w is w0 else np.array(w)
+        return RigidBodyState(
+            pos_ned_m=np.array(y[0:3]), vel_ned_m_s=np.array(y[3:6]),
+            q_wxyz=np.array(y[6:10]), omega_frd_rad_s=np.array(y[10:13]),
+            rotor_omega_rad_s=rotors), pending
+
+    # ---- the flat-state API: what `Simulation` uses to skip building objects per step ------
+    def flatten(self, state: RigidBodyState) -> tuple[list[float], list[float]]:
+        """Validated ``(y, w)``: ``y`` = p, v, q, ω (13 floats), ``w`` the rotor speeds."""
+        return self._state_list(state), state.rotor_omega_rad_s.tolist()
+
+    def unflatten(self, y: list[float], w: list[float]) -> RigidBodyState:
+        """The :class:`RigidBodyState` of a flat ``(y, w)`` (fresh arrays)."""
+        return RigidBodyState(
+            pos_ned_m=np.array(y[0:3]), vel_ned_m_s=np.array(y[3:6]),
+            q_wxyz=np.array(y[6:10]), omega_frd_rad_s=np.array(y[10:13]),
+            rotor_omega_rad_s=np.array(w))
+
+    def check_command(self, cmd: ActuatorCommand) -> tuple:
+        """Validate ``cmd`` (raises ValueError as :meth:`step`); the opaque checked command
+        for :meth:`flat_step` (valid while ``cmd``'s arrays are not modified)."""
+        return self._check_cmd(cmd)
+
+    def check_external(self, values: tuple[float, ...]) -> tuple:
+        """Validate external inputs given as :meth:`ExternalInputs.values` (raises ValueError
+        as :meth:`step`); the opaque checked inputs for :meth:`flat_step`."""
+        if len(values) != 18:
+            raise ValueError(f"Plant: external input values: expected 18, got {len(values)}")
+        return self._ext_constants_of(values)
+
+    def flat_step(self, y0: list[float], w0: list[float], checked_cmd: tuple,
+                  checked_ext: tuple, dt_s: float) -> tuple[list[float], list[float], tuple]:
+        """:meth:`step_deferred` on a flat state from :meth:`flatten` or a previous
+        ``flat_step``, with the command and external inputs from :meth:`check_command` and
+        :meth:`check_external` (inputs untouched). Returns ``(y, w, pending)``; ``w is w0`` in
+        ``ideal`` mode."""
+        # Scalar Python floats throughout: numpy's per-call overhead dominates on 3-vectors.
         if not 0.0 < dt_s < math.inf:
             raise ValueError(f"Plant.step: dt_s must be > 0 and finite, got {dt_s!r}")
         h = float(dt_s)
-        c, a_ext = self._ext_constants(ext)
-        wrench = self._check_cmd(cmd)
-        y0 = self._state_list(state)
+        c, (aex, aey, aez) = checked_ext
+        wrench, wcs = checked_cmd
+        im = self._inv_m
+        ix, iy, iz = self._inv_j
 
         if self._actuators == "rotors":
             # Exact rotor speed at the RK4 stage times 0, h/2, h for the held command.
-            w0 = state.rotor_omega_rad_s
-            wc = np.minimum(np.maximum(cmd.rotor_omega_rad_s, self._wmin), self._wmax)
-            e_up = math.exp(-0.5 * h / self._tau_up)
-            e_dn = math.exp(-0.5 * h / self._tau_down)
-            a_half = np.where(wc > w0, e_up, e_dn)
-            d = w0 - wc
-            w_half = wc + d * a_half
-            w_end = wc + d * (a_half * a_half)
-            sq = np.array((w0, w_half, w_end))
-            sq *= sq
-            (f0, f1, f2), (tx0, tx1, tx2), (ty0, ty1, ty2), (tz0, tz1, tz2) = (
-                self._eff @ sq.T).tolist()
-            u0 = self._stage(f0, tx0, ty0, tz0, a_ext)
-            u1 = self._stage(f1, tx1, ty1, tz1, a_ext)
-            u2 = self._stage(f2, tx2, ty2, tz2, a_ext)
-            rotor_end = w_end
-            thrust_end, torque_end = f2, (tx2, ty2, tz2)
+            (f0, tx0, ty0, tz0), (f1, tx1, ty1, tz1), (f2, tx2, ty2, tz2), rotor_end = (
+                self._rotor_stages(w0, wcs, h))
         else:
-            thrust_end, torque_end = wrench
-            u0 = u1 = u2 = self._stage(thrust_end, *torque_end, a_ext)
-            rotor_end = state.rotor_omega_rad_s
+            f0, (tx0, ty0, tz0) = wrench
+            f1, tx1, ty1, tz1 = f2, tx2, ty2, tz2 = f0, tx0, ty0, tz0
+            rotor_end = w0
+        thrust_end, torque_end = f2, (tx2, ty2, tz2)
+        # Stage inputs: thrust per mass and ω̇ from rotor + external torques.
+        u0 = (f0 * im, tx0 * ix + aex, ty0 * iy + aey, tz0 * iz + aez)
+        u1 = (f1 * im, tx1 * ix + aex, ty1 * iy + aey, tz1 * iz + aez)
+        u2 = (f2 * im, tx2 * ix + aex, ty2 * iy + aey, tz2 * iz + aez)
 
-        # Hand-written classic RK4 on (p, v, q, ω): numpy overhead dominates on 13 scalars.
-        f = self._deriv
+        gz = self._ground_z_m
+        if gz is not None and y0[2] >= gz and y0[5] >= 0.0:
+            # On the ground at the start: thrust and yaw acceleration with the RK4 weights.
+            thr = (u0[0] + 4.0 * u1[0] + u2[0]) / 6.0
+            alz = (u0[3] + 4.0 * u1[3] + u2[3]) / 6.0
+            res = self._contact_step(y0, thr, alz, c, h, gz)
+            if res is not None:
+                y_end, out = res
+                return y_end, rotor_end, (True, (out, c, thrust_end, torque_end))
+            # else the normal force would be negative: lift-off, free flight.
+
+        # Classic RK4 on (p, v, q, ω), written out on scalars; ṗ = v needs no evaluation.
+        d = self._deriv
+        px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = y0
         hh = 0.5 * h
-        k1 = f(y0, u0, c)
-        y = [a + hh * b for a, b in zip(y0, k1, strict=True)]
-        k2 = f(y, u1, c)
-        y = [a + hh * b for a, b in zip(y0, k2, strict=True)]
-        k3 = f(y, u1, c)
-        y = [a + h * b for a, b in zip(y0, k3, strict=True)]
-        k4 = f(y, u2, c)
+        a1x, a1y, a1z, e1w, e1x, e1y, e1z, b1x, b1y, b1z = d(
+            vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u0, c)
+        v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
+        a2x, a2y, a2z, e2w, e2x, e2y, e2z, b2x, b2y, b2z = d(
+            v2x, v2y, v2z, qw + hh * e1w, qx + hh * e1x, qy + hh * e1y, qz + hh * e1z,
+            wx + hh * b1x, wy + hh * b1y, wz + hh * b1z, u1, c)
+        v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
+        a3x, a3y, a3z, e3w, e3x, e3y, e3z, b3x, b3y, b3z = d(
+            v3x, v3y, v3z, qw + hh * e2w, qx + hh * e2x, qy + hh * e2y, qz + hh * e2z,
+            wx + hh * b2x, wy + hh * b2y, wz + hh * b2z, u1, c)
+        v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
+        a4x, a4y, a4z, e4w, e4x, e4y, e4z, b4x, b4y, b4z = d(
+            v4x, v4y, v4z, qw + h * e3w, qx + h * e3x, qy + h * e3y, qz + h * e3z,
+            wx + h * b3x, wy + h * b3y, wz + h * b3z, u2, c)
         h6 = h / 6.0
-        px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = (
-            a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
-            for a, b1, b2, b3, b4 in zip(y0, k1, k2, k3, k4, strict=True)
-        )
+        px += h6 * (vx + 2.0 * (v2x + v3x) + v4x)
+        py += h6 * (vy + 2.0 * (v2y + v3y) + v4y)
+        pz += h6 * (vz + 2.0 * (v2z + v3z) + v4z)
+        vx += h6 * (a1x + 2.0 * (a2x + a3x) + a4x)
+        vy += h6 * (a1y + 2.0 * (a2y + a3y) + a4y)
+        vz += h6 * (a1z + 2.0 * (a2z + a3z) + a4z)
+        qw += h6 * (e1w + 2.0 * (e2w + e3w) + e4w)
+        qx += h6 * (e1x + 2.0 * (e2x + e3x) + e4x)
+        qy += h6 * (e1y + 2.0 * (e2y + e3y) + e4y)
+        qz += h6 * (e1z + 2.0 * (e2z + e3z) + e4z)
+        wx += h6 * (b1x + 2.0 * (b2x + b3x) + b4x)
+        wy += h6 * (b1y + 2.0 * (b2y + b3y) + b4y)
+        wz += h6 * (b1z + 2.0 * (b2z + b3z) + b4z)
         if not math.isfinite(px + py + pz + vx + vy + vz + qw + qx + qy + qz + wx + wy + wz):
             raise ValueError(f"Plant.step: the state became non-finite (dt_s = {h} s too large "
                              "for the dynamics?)")
@@ -301,31 +419,48 @@ class Plant:
         qy *= inv_norm
         qz *= inv_norm
 
-        on_ground = False
-        gz = self._ground_z_m
         if gz is not None and pz >= gz:
-            on_ground = True
-            pz = gz
-            if vz > 0.0:
-                vz = 0.0
-            damp = math.exp(-h / GROUND_DAMPING_TAU_S)
-            vx *= damp
-            vy *= damp
-            wx *= damp
-            wy *= damp
-            wz *= damp
+            y_end, out = self._touch_down(
+                y0, [px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz], h, gz)
+            return y_end, rotor_end, (True, (out, c, thrust_end, torque_end))
+        return ([px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz], rotor_end,
+                (False, (vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u2, c, thrust_end, torque_end,
+                         False)))
 
-        y_end = [px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz]
-        new_state = RigidBodyState(
-            pos_ned_m=np.array((px, py, pz)),
-            vel_ned_m_s=np.array((vx, vy, vz)),
-            q_wxyz=np.array((qw, qx, qy, qz)),
-            omega_frd_rad_s=np.array((wx, wy, wz)),
-            rotor_omega_rad_s=rotor_end,
-        )
-        out = self._output(y_end, self._stage(thrust_end, *torque_end, a_ext), c,
-                           thrust_end, torque_end, on_ground)
-        return new_state, out
+    def _rotor_stages(self, w0s: list[float], wcs: list[float], h: float) -> tuple:
+        """``(f, τx, τy, τz)`` at t = 0, h/2, h for the first-order lag of each rotor toward
+        its clipped command (exact), and the rotor speeds at h as a list."""
+        lag = self._lag
+        if lag[0] != h:
+            e_up = math.exp(-0.5 * h / self._tau_up)
+            e_dn = math.exp(-0.5 * h / self._tau_down)
+            lag = self._lag = (h, e_up, e_up * e_up, e_dn, e_dn * e_dn)
+        _, e_up, e_up2, e_dn, e_dn2 = lag
+        wmin, wmax = self._wmin, self._wmax
+        f0 = f1 = f2 = x0 = x1 = x2 = y0 = y1 = y2 = z0 = z1 = z2 = 0.0
+        w_end: list[float] = []
+        for w, c, (kf, kx, ky, kz) in zip(w0s, wcs, self._eff_cols, strict=True):
+            c = wmin if c < wmin else (wmax if c > wmax else c)
+            d = w - c
+            if c > w:
+                wh, we = c + d * e_up, c + d * e_up2
+            else:
+                wh, we = c + d * e_dn, c + d * e_dn2
+            w_end.append(we)
+            s0, s1, s2 = w * w, wh * wh, we * we
+            f0 += kf * s0
+            f1 += kf * s1
+            f2 += kf * s2
+            x0 += kx * s0
+            x1 += kx * s1
+            x2 += kx * s2
+            y0 += ky * s0
+            y1 += ky * s1
+            y2 += ky * s2
+            z0 += kz * s0
+            z1 += kz * s1
+            z2 += kz * s2
+        return (f0, x0, y0, z0), (f1, x1, y1, z1), (f2, x2, y2, z2), w_end
 
     def evaluate(self, state: RigidBodyState, cmd: ActuatorCommand,
                  ext: ExternalInputs) -> PlantOutput:
@@ -333,10 +468,12 @@ class Plant:
 
         In ``rotors`` mode the wrench comes from ``state.rotor_omega_rad_s`` (the command only
         affects the future); in ``ideal`` mode from ``cmd.wrench``. Same validation as
-        :meth:`step`. ``on_ground`` means ``z ≥ ground_z_m``.
+        :meth:`step`. ``on_ground`` means ``z ≥ ground_z_m``; standing there (not moving up,
+        N ≥ 0) the output holds the instantaneous contact and friction forces (a touch-down
+        impulse exists only over a step: see :meth:`step`).
         """
         c, a_ext = self._ext_constants(ext)
-        wrench = self._check_cmd(cmd)
+        wrench, _ = self._check_cmd(cmd)
         y = self._state_list(state)
         if self._actuators == "rotors":
             w = state.rotor_omega_rad_s
@@ -344,10 +481,121 @@ class Plant:
             torque = (tx, ty, tz)
         else:
             thrust, torque = wrench
+        u = self._stage(thrust, *torque, a_ext)
         gz = self._ground_z_m
         on_ground = gz is not None and y[2] >= gz
-        return self._output(y, self._stage(thrust, *torque, a_ext), c, thrust, torque,
-                            on_ground)
+        if on_ground and y[5] >= 0.0:
+            out = self._contact_accel(y, u[0], u[3], c)
+            if out is not None:
+                return self._finish_output(out, c, thrust, torque)
+        return self._output(*y[3:], u, c, thrust, torque, on_ground)
+
+    # ----------------------------------------------------------------------------------------
+    def _ground_accel(self, vx: float, vy: float, qw: float, qz: float, thr: float,
+                      c: tuple[float, ...]) -> tuple[float, float, float]:
+        """Non-contact specific forces on a level vehicle on the ground (v_z = 0, yaw from
+        ``(qw, qz)``): ``(n, a_x, a_y)`` with ``n`` the NED-down component incl. gravity (the
+        normal force per mass the ground must supply; < 0 lifts off) and ``a_x, a_y`` the
+        horizontal NED accelerations without friction (m/s²)."""
+        windx, windy, windz, fbx, fby, fbz, anx, any_, anz = c
+        clx, cly, clz = self._clin
+        cqx, cqy, cqz = self._cquad
+        r00 = 1.0 - 2.0 * qz * qz
+        r10 = 2.0 * qw * qz  # R = [[r00, −r10, 0], [r10, r00, 0], [0, 0, 1]]
+        ux, uy = vx - windx, vy - windy
+        bx = r00 * ux + r10 * uy
+        by = r00 * uy - r10 * ux
+        bz = -windz
+        sx = fbx - (clx + cqx * abs(bx)) * bx
+        sy = fby - (cly + cqy * abs(by)) * by
+        sz = fbz - thr - (clz + cqz * abs(bz)) * bz
+        return sz + anz, r00 * sx - r10 * sy + anx, r10 * sx + r00 * sy + any_
+
+    def _contact_step(self, y0: list[float], thr: float, alz: float, c: tuple[float, ...],
+                      h: float, gz: float) -> tuple | None:
+        """One step standing on the ground, or None if the vehicle lifts off (N < 0)."""
+        px, py, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = y0
+        if qx != 0.0 or qy != 0.0:  # arrived tilted: the gear levels it, yaw kept
+            qw, qz = _level(qw, qx, qy, qz)
+            qx = qy = 0.0
+            moved = True
+        else:
+            moved = False
+        n, ahx, ahy = self._ground_accel(vx, vy, qw, qz, thr, c)
+        if n < 0.0:
+            return None
+        fr = GROUND_FRICTION_MU * n
+        vx1, vy1, dx, dy = _coulomb(vx, vy, ahx, ahy, fr, h)
+        wz1, _, dyaw, _ = _coulomb(wz, 0.0, alz, 0.0, fr * self._yaw_arm, h)
+        if moved or dyaw != 0.0:
+            yaw = 2.0 * math.atan2(qz, qw) + dyaw
+            qw, qz = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+        inv_h = 1.0 / h
+        out = (vx1, vy1, 0.0, qw, qz,
+               (vx1 - vx) * inv_h, (vy1 - vy) * inv_h, -vz * inv_h,
+               -wx * inv_h, -wy * inv_h, (wz1 - wz) * inv_h)
+        return [px + dx, py + dy, gz, vx1, vy1, 0.0, qw, 0.0, 0.0, qz, 0.0, 0.0, wz1], out
+
+    def _contact_accel(self, y: list[float], thr: float, alz: float,
+                       c: tuple[float, ...]) -> tuple | None:
+        """Instantaneous contact version of :meth:`_contact_step` (for :meth:`evaluate`)."""
+        _, _, _, vx, vy, _, qw, qx, qy, qz, _, _, wz = y
+        if qx != 0.0 or qy != 0.0:
+            qw, qz = _level(qw, qx, qy, qz)
+        n, ahx, ahy = self._ground_accel(vx, vy, qw, qz, thr, c)
+        if n < 0.0:
+            return None
+        fr = GROUND_FRICTION_MU * n
+        ax, ay = _coulomb_accel(vx, vy, ahx, ahy, fr)
+        dwz, _ = _coulomb_accel(wz, 0.0, alz, 0.0, fr * self._yaw_arm)
+        return (vx, vy, 0.0, qw, qz, ax, ay, 0.0, 0.0, 0.0, dwz)
+
+    def _touch_down(self, y0: list[float], y: list[float], h: float,
+                    gz: float) -> tuple[list[float], tuple]:
+        """A free step ``y0 → y`` that ended at/below the ground: stop it there (see module)."""
+        px, py, _, vx, vy, vz, qw, qx, qy, qz, _, _, wz = y
+        dvz = vz if vz > 0.0 else 0.0  # the normal impulse per mass
+        take = GROUND_FRICTION_MU * dvz  # the friction impulse it allows
+        speed = math.hypot(vx, vy)
+        if speed > 0.0:
+            k = 1.0 - take / speed if take < speed else 0.0
+            vx *= k
+            vy *= k
+        take_w = take * self._yaw_arm
+        wz = 0.0 if take_w >= abs(wz) else wz - math.copysign(take_w, wz)
+        qw, qz = _level(qw, qx, qy, qz)
+        inv_h = 1.0 / h
+        out = (vx, vy, 0.0, qw, qz,
+               (vx - y0[3]) * inv_h, (vy - y0[4]) * inv_h, -y0[5] * inv_h,
+               -y0[10] * inv_h, -y0[11] * inv_h, (wz - y0[12]) * inv_h)
+        return [px, py, gz, vx, vy, 0.0, qw, 0.0, 0.0, qz, 0.0, 0.0, wz], out
+
+    def _finish_output(self, out: tuple, c: tuple[float, ...], thrust_n: float,
+                       torque: tuple[float, float, float]) -> PlantOutput:
+        """PlantOutput of a level vehicle on the ground from
+        ``(vx, vy, vz, qw, qz, a_ned (3), ω̇ (3))``: specific force = a − g e3 in FRD."""
+        vx, vy, vz, qw, qz, ax, ay, az, dwx, dwy, dwz = out
+        r00 = 1.0 - 2.0 * qz * qz
+        r10 = 2.0 * qw * qz
+        ux, uy, uz = vx - c[0], vy - c[1], vz - c[2]
+        bx = r00 * ux + r10 * uy
+        by = r00 * uy - r10 * ux
+        m = self._m
+        cl, cq = self._clin, self._cquad
+        return PlantOutput(
+            specific_force_frd_m_s2=np.array((r00 * ax + r10 * ay, r00 * ay - r10 * ax,
+                                              az - GRAVITY_M_S2)),
+            accel_ned_m_s2=np.array((ax, ay, az)),
+            ang_accel_frd_rad_s2=np.array((dwx, dwy, dwz)),
+            thrust_n=thrust_n,
+            torque_frd_nm=np.array(torque),
+            drag_frd_n=np.array((
+                -m * (cl[0] + cq[0] * abs(bx)) * bx,
+                -m * (cl[1] + cq[1] * abs(by)) * by,
+                -m * (cl[2] + cq[2] * abs(uz)) * uz,
+            )),
+            on_ground=True,
+        )
 
     # ----------------------------------------------------------------------------------------
     def _stage(self, thrust_n: float, tx: float, ty: float, tz: float,
@@ -360,18 +608,23 @@ class Plant:
     def _ext_constants(self, ext: ExternalInputs) -> tuple[tuple[float, ...],
                                                            tuple[float, float, float]]:
         """Validate ``ext``; return the derivative's per-step constants and the external ω̇."""
-        fnx, fny, fnz = ext.force_ned_n.tolist()
-        anx, any_, anz = ext.accel_ned_m_s2.tolist()
-        fbx, fby, fbz = ext.force_frd_n.tolist()
-        tbx, tby, tbz = ext.torque_frd_nm.tolist()
-        abx, aby, abz = ext.ang_accel_frd_rad_s2.tolist()
-        wnx, wny, wnz = ext.wind_ned_m_s.tolist()
+        if not isinstance(ext, ExternalInputs):
+            raise TypeError(f"Plant: ext must be ExternalInputs, got {type(ext).__name__}")
+        values = ext.values()
+        if len(values) != 18:
+            raise ValueError("Plant: every ExternalInputs field must have shape (3,)")
+        return self._ext_constants_of(values)
+
+    def _ext_constants_of(self, values: tuple[float, ...]) -> tuple[tuple[float, ...],
+                                                                   tuple[float, float, float]]:
+        (fnx, fny, fnz, anx, any_, anz, fbx, fby, fbz, tbx, tby, tbz, abx, aby, abz,
+         wnx, wny, wnz) = values
         total = (fnx + fny + fnz + anx + any_ + anz + fbx + fby + fbz + tbx + tby + tbz
                  + abx + aby + abz + wnx + wny + wnz)
         if not math.isfinite(total):  # a NaN/Inf anywhere makes the sum non-finite
-            bad = [n for n in _EXT_FIELDS if not np.all(np.isfinite(getattr(ext, n)))]
-            raise ValueError(f"Plant: non-finite external input(s) {bad}: "
-                             + ", ".join(f"{n}={getattr(ext, n)}" for n in bad))
+            bad = [f"{n}={list(values[3 * i:3 * i + 3])}" for i, n in enumerate(_EXT_FIELDS)
+                   if not math.isfinite(sum(values[3 * i:3 * i + 3]))]
+            raise ValueError(f"Plant: non-finite external input(s): {', '.join(bad)}")
         im = self._inv_m
         ix, iy, iz = self._inv_j
         c = (wnx, wny, wnz,
@@ -379,8 +632,10 @@ class Plant:
              fnx * im + anx, fny * im + any_, GRAVITY_M_S2 + fnz * im + anz)
         return c, (tbx * ix + abx, tby * iy + aby, tbz * iz + abz)
 
-    def _check_cmd(self, cmd: ActuatorCommand) -> tuple[float, tuple[float, float, float]]:
-        """Validate ``cmd`` (both fields, whatever the mode); return the wrench as floats."""
+    def _check_cmd(self, cmd: ActuatorCommand) -> tuple[tuple[float, tuple[float, float, float]],
+                                                        list[float]]:
+        """Validate ``cmd`` (both fields, whatever the mode); return the wrench as floats and
+        the rotor commands as a list."""
         thrust = float(cmd.wrench.thrust_n)
         tx, ty, tz = cmd.wrench.torque_frd_nm.tolist()
         if not math.isfinite(thrust + tx + ty + tz):
@@ -392,7 +647,7 @@ class Plant:
         if self._actuators == "rotors" and len(w) != self._n:
             raise ValueError(f"Plant: cmd.rotor_omega_rad_s has {len(w)} entries, the "
                              f"airframe {self._airframe.name!r} has {self._n} rotors")
-        return thrust, (tx, ty, tz)
+        return (thrust, (tx, ty, tz)), w
 
     def _state_list(self, state: RigidBodyState) -> list[float]:
         y = (state.pos_ned_m.tolist() + state.vel_ned_m_s.tolist() + state.q_wxyz.tolist()
@@ -404,66 +659,115 @@ class Plant:
                              f"got {state.rotor_omega_rad_s.shape}")
         return y
 
-    def _output(self, y: list[float], u: tuple[float, float, float, float],
-                c: tuple[float, ...], thrust_n: float, torque: tuple[float, float, float],
-                on_ground: bool) -> PlantOutput:
-        _, _, _, vx, vy, vz, qw, qx, qy, qz, _, _, _ = y
-        _, _, _, ax, ay, az, _, _, _, _, dwx, dwy, dwz = self._deriv(y, u, c)
-        if on_ground and az > 0.0:
-            az = 0.0  # the ground pushes back: its reaction is a non-gravitational force
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(qw, qx, qy, qz)
-        # Specific force = (v̇ − g e3) in FRD.
-        sx, sy, sz = ax, ay, az - GRAVITY_M_S2
-        ux, uy, uz = vx - c[0], vy - c[1], vz - c[2]
+    def _output(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
+                qz: float, wx: float, wy: float, wz: float,
+                u: tuple[float, float, float, float], c: tuple[float, ...], thrust_n: float,
+                torque: tuple[float, float, float], on_ground: bool) -> PlantOutput:
+        """Free-flight :class:`PlantOutput` at ``(v, q, ω)`` (q unit) with stage input ``u``."""
+        windx, windy, windz, fbx, fby, fbz, anx, any_, anz = c
+        thr, alx, aly, alz = u
+        clx, cly, clz = self._clin
+        cqx, cqy, cqz = self._cquad
+        gx_, gy_, gz_ = self._gyro
+        xx, yy, zz = qx * qx, qy * qy, qz * qz
+        xy, xz, yz = qx * qy, qx * qz, qy * qz
+        sw_x, sw_y, sw_z = qw * qx, qw * qy, qw * qz
+        r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - sw_z), 2.0 * (xz + sw_y)
+        r10, r11, r12 = 2.0 * (xy + sw_z), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - sw_x)
+        r20, r21, r22 = 2.0 * (xz - sw_y), 2.0 * (yz + sw_x), 1.0 - 2.0 * (xx + yy)
+        ux, uy, uz = vx - windx, vy - windy, vz - windz
         bx = r00 * ux + r10 * uy + r20 * uz
         by = r01 * ux + r11 * uy + r21 * uz
         bz = r02 * ux + r12 * uy + r22 * uz
+        dx = (clx + cqx * abs(bx)) * bx  # drag per mass, FRD
+        dy = (cly + cqy * abs(by)) * by
+        dz = (clz + cqz * abs(bz)) * bz
+        sx, sy, sz = fbx - dx, fby - dy, fbz - thr - dz
+        ax = r00 * sx + r01 * sy + r02 * sz + anx
+        ay = r10 * sx + r11 * sy + r12 * sz + any_
+        az = r20 * sx + r21 * sy + r22 * sz + anz
+        # Specific force = body forces + the non-gravitational part of the NED terms, in FRD.
+        nz = anz - GRAVITY_M_S2
         m = self._m
-        cl, cq = self._clin, self._cquad
         return PlantOutput(
             specific_force_frd_m_s2=np.array((
-                r00 * sx + r10 * sy + r20 * sz,
-                r01 * sx + r11 * sy + r21 * sz,
-                r02 * sx + r12 * sy + r22 * sz,
+                sx + r00 * anx + r10 * any_ + r20 * nz,
+                sy + r01 * anx + r11 * any_ + r21 * nz,
+                sz + r02 * anx + r12 * any_ + r22 * nz,
             )),
             accel_ned_m_s2=np.array((ax, ay, az)),
-            ang_accel_frd_rad_s2=np.array((dwx, dwy, dwz)),
+            ang_accel_frd_rad_s2=np.array((alx - gx_ * wy * wz, aly - gy_ * wz * wx,
+                                           alz - gz_ * wx * wy)),
             thrust_n=thrust_n,
             torque_frd_nm=np.array(torque),
-            drag_frd_n=np.array((
-                -m * (cl[0] + cq[0] * abs(bx)) * bx,
-                -m * (cl[1] + cq[1] * abs(by)) * by,
-                -m * (cl[2] + cq[2] * abs(bz)) * bz,
-            )),
+            drag_frd_n=np.array((-m * dx, -m * dy, -m * dz)),
             on_ground=on_ground,
         )
 
 
-def _rotation(qw: float, qx: float, qy: float,
-              qz: float) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """Row-major entries of R(q) body→NED (q assumed unit)."""
-    xx, yy, zz = qx * qx, qy * qy, qz * qz
-    xy, xz, yz = qx * qy, qx * qz, qy * qz
-    wx, wy, wz = qw * qx, qw * qy, qw * qz
-    return (1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
-            2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
-            2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy))
+def _level(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float]:
+    """``(qw, qz)`` of the level attitude with the yaw of ``q`` (Z-Y-X yaw kept)."""
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+
+
+def _coulomb(vx: float, vy: float, ax: float, ay: float, bound: float,
+             h: float) -> tuple[float, float, float, float]:
+    """Step ``h`` of a point with velocity ``v`` under a held acceleration ``a`` and Coulomb
+    friction of magnitude ``bound`` (same units as ``a``; static = kinetic).
+
+    Sliding: friction opposes ``v`` (direction held over the step); if it would reverse ``v``
+    the point stops there, then stays (``|a| ≤ bound``) or slides off along ``a``. At rest it
+    moves only if ``|a| > bound``. Exact for a straight-line motion. Returns
+    ``(v_end_x, v_end_y, displacement_x, displacement_y)``.
+    """
+    t = dx = dy = 0.0
+    speed = math.hypot(vx, vy)
+    if speed > 0.0:
+        kx = ax - bound * vx / speed
+        ky = ay - bound * vy / speed
+        vx1, vy1 = vx + h * kx, vy + h * ky
+        if vx1 * vx + vy1 * vy > 0.0:
+            return vx1, vy1, h * (vx + 0.5 * h * kx), h * (vy + 0.5 * h * ky)
+        t = -speed * speed / (kx * vx + ky * vy)  # when its speed along v vanishes, ≤ h
+        dx, dy = t * (vx + 0.5 * t * kx), t * (vy + 0.5 * t * ky)
+    a = math.hypot(ax, ay)
+    if a <= bound:
+        return 0.0, 0.0, dx, dy
+    k = 1.0 - bound / a
+    r = h - t
+    return r * k * ax, r * k * ay, dx + 0.5 * r * r * k * ax, dy + 0.5 * r * r * k * ay
+
+
+def _coulomb_accel(vx: float, vy: float, ax: float, ay: float,
+                   bound: float) -> tuple[float, float]:
+    """Instantaneous acceleration of :func:`_coulomb`'s point."""
+    speed = math.hypot(vx, vy)
+    if speed > 0.0:
+        return ax - bound * vx / speed, ay - bound * vy / speed
+    a = math.hypot(ax, ay)
+    if a <= bound:
+        return 0.0, 0.0
+    k = 1.0 - bound / a
+    return k * ax, k * ay
 
 
 def _make_derivative(clin: tuple[float, ...], cquad: tuple[float, ...],
                      gyro: tuple[float, float, float]) -> Callable[..., tuple[float, ...]]:
-    """Build ``ẏ = f(y, u, c)`` for y = (p, v, q, ω) (13 floats), with the plant constants bound.
+    """Build ``(v̇, q̇, ω̇) = f(v, q, ω, u, c)`` on scalars (ṗ = v is left to the caller), the
+    plant constants bound.
 
     ``u = (f/m, αx, αy, αz)``: thrust per mass and ω̇ from rotor + external torques.
     ``c = (wind_ned (3), body specific force (3), NED acceleration incl. gravity (3))``.
+    Returns 10 floats: v̇ (3), q̇ (4, w x y z), ω̇ (3).
     """
     clx, cly, clz = clin
     cqx, cqy, cqz = cquad
     gx_, gy_, gz_ = gyro
 
-    def deriv(y: list[float], u: tuple[float, float, float, float],
+    def deriv(vx: float, vy: float, vz: float, qw: float, qx: float, qy: float, qz: float,
+              wx: float, wy: float, wz: float, u: tuple[float, float, float, float],
               c: tuple[float, ...]) -> tuple[float, ...]:
-        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = y
         thr, alx, aly, alz = u
         windx, windy, windz, fbx, fby, fbz, anx, any_, anz = c
         xx, yy, zz = qx * qx, qy * qy, qz * qz
@@ -481,7 +785,6 @@ def _make_derivative(clin: tuple[float, ...], cquad: tuple[float, ...],
         sy = fby - (cly + cqy * abs(by)) * by
         sz = fbz - thr - (clz + cqz * abs(bz)) * bz
         return (
-            vx, vy, vz,
             r00 * sx + r01 * sy + r02 * sz + anx,
             r10 * sx + r11 * sy + r12 * sz + any_,
             r20 * sx + r21 * sy + r22 * sz + anz,

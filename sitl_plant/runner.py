@@ -80,8 +80,16 @@ def run_inproc(
     disturbance_scale: float = 1.0,
     csv_path: Path | None = None,
     progress: Callable[[float], None] | None = None,
+    actuation_delay_steps: int = 0,
 ) -> RunResult:
-    """Fly ``scenario`` with ``controller`` ("ndob" | "pid") in lockstep, in this process."""
+    """Fly ``scenario`` with ``controller`` ("ndob" | "pid") in lockstep, in this process.
+
+    ``actuation_delay_steps``: the command computed at a control step is applied that many
+    control steps later (0: at once). 1 is what a controller on the far side of a MAVLink
+    link gets in lockstep (its command reaches the autopilot's next cycle); the tuning uses
+    it so that the gains keep a delay margin."""
+    if actuation_delay_steps < 0:
+        raise ValueError(f"actuation_delay_steps = {actuation_delay_steps}: must be ≥ 0")
     wall0 = time.perf_counter()
     af = scenario.airframe
     ctrl = build_controller(controller, scenario)
@@ -98,6 +106,7 @@ def run_inproc(
 
     ref0 = traj.sample(0.0)
     cmd = sim.plant.hover_command()
+    delayed = [cmd] * actuation_delay_steps  # commands computed but not yet applied
     log = RunLog(run_columns(af.n_rotors), (n_total - n_pre) // every + 2, csv_path)
     ekf_state = None
     last_att: AttitudeSample | None = None
@@ -128,7 +137,11 @@ def run_inproc(
                 if ctrl_state is None:
                     ctrl_state = ctrl.init(estimate)
                 ctrl_state, out = ctrl.step(ctrl_state, estimate, ref, dt_c)
-                cmd = out.command
+                if delayed:
+                    delayed.append(out.command)
+                    cmd = delayed.pop(0)
+                else:
+                    cmd = out.command
                 if t >= -1e-12:
                     _log_row(log, t, sim.state, ref, estimate, out, sim.output, sim.ext, m,
                              inv_j)
@@ -159,25 +172,41 @@ def _log_row(
     m: float,
     inv_j: np.ndarray,
 ) -> None:
-    euler = s.euler_rad
-    r = s.rotation
+    # Python floats, not numpy on 3-vectors: a row is ~60 scalars and numpy's per-call
+    # overhead would dominate (this runs every control step).
+    euler = s.euler_rad.tolist()
+    pos = s.pos_ned_m.tolist()
     if po is not None:
-        thrust, tau = po.thrust_n, po.torque_frd_nm
+        thrust, tau = po.thrust_n, po.torque_frd_nm.tolist()
         # Lumped disturbances as the observers define them: everything but rotors and gravity.
-        dp_true = r @ (po.specific_force_frd_m_s2 + np.array([0.0, 0.0, thrust / m]))
-        deta_true = po.ang_accel_frd_rad_s2 - tau * inv_j
+        qw, qx, qy, qz = s.q_wxyz.tolist()
+        fx, fy, fz = po.specific_force_frd_m_s2.tolist()
+        fz += thrust / m
+        dp_true = [
+            (1.0 - 2.0 * (qy * qy + qz * qz)) * fx + 2.0 * (qx * qy - qw * qz) * fy
+            + 2.0 * (qx * qz + qw * qy) * fz,
+            2.0 * (qx * qy + qw * qz) * fx + (1.0 - 2.0 * (qx * qx + qz * qz)) * fy
+            + 2.0 * (qy * qz - qw * qx) * fz,
+            2.0 * (qx * qz - qw * qy) * fx + 2.0 * (qy * qz + qw * qx) * fy
+            + (1.0 - 2.0 * (qx * qx + qy * qy)) * fz,
+        ]
+        deta_true = [a - b * c for a, b, c in zip(po.ang_accel_frd_rad_s2.tolist(), tau,
+                                                   inv_j.tolist(), strict=True)]
     else:
-        thrust, tau = out.command.wrench.thrust_n, out.command.wrench.torque_frd_nm
-        dp_true = deta_true = np.zeros(3)
-    att_err = math.sqrt(float(np.sum(wrap_pi(euler - out.euler_sp_rad) ** 2)))
-    row = np.concatenate([
-        [t], s.pos_ned_m, s.vel_ned_m_s, euler, s.omega_frd_rad_s,
-        ref.pos_ned_m, ref.vel_ned_m_s, out.euler_sp_rad,
-        est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
-        [out.requested.thrust_n], out.requested.torque_frd_nm,
-        [thrust], tau, s.rotor_omega_rad_s,
-        dp_true, out.d_p_hat_m_s2, deta_true, out.d_eta_hat_rad_s2,
-        ext.wind_ned_m_s,
-        [float(np.linalg.norm(s.pos_ned_m - ref.pos_ned_m)), att_err],
+        thrust = out.command.wrench.thrust_n
+        tau = out.command.wrench.torque_frd_nm.tolist()
+        dp_true = deta_true = [0.0, 0.0, 0.0]
+    sp = out.euler_sp_rad.tolist()
+    att_err = math.sqrt(sum(wrap_pi(a - b) ** 2 for a, b in zip(euler, sp, strict=True)))
+    ref_pos = ref.pos_ned_m.tolist()
+    pos_err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, ref_pos, strict=True)))
+    log.append([
+        t, *pos, *s.vel_ned_m_s.tolist(), *euler, *s.omega_frd_rad_s.tolist(),
+        *ref_pos, *ref.vel_ned_m_s.tolist(), *sp,
+        *est.pos_ned_m.tolist(), *est.vel_ned_m_s.tolist(), *est.euler_rad.tolist(),
+        out.requested.thrust_n, *out.requested.torque_frd_nm.tolist(),
+        thrust, *tau, *s.rotor_omega_rad_s.tolist(),
+        *dp_true, *out.d_p_hat_m_s2.tolist(), *deta_true, *out.d_eta_hat_rad_s2.tolist(),
+        *ext.wind_ned_m_s.tolist(),
+        pos_err, att_err,
     ])
-    log.append(row)

@@ -7,7 +7,6 @@ and are found by name (``paper``); anything else is a path.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +17,7 @@ from companion.control.ndob import NdobGains
 from companion.control.pid import PidGains
 from companion.estimation.ekf import EkfConfig
 from companion.params import ConfigError, ParamGroup, param
-from companion.trajectory import Helix, Hover, Line, Trajectory
+from companion.trajectory import Trajectory, trajectory_from_table
 from sitl_plant.disturbances import Disturbance, build_disturbance
 from sitl_plant.sensors import SensorConfig, sensor_config_from_dict
 
@@ -99,7 +98,6 @@ class Scenario:
 
 _TOP = {"scenario", "vehicle", "trajectory", "disturbance", "sensors", "estimator",
         "controller", "metrics"}
-_TRAJ: dict[str, type] = {"helix": Helix, "hover": Hover, "line": Line}
 
 
 def _table(d: dict[str, Any], key: str, source: str) -> dict[str, Any]:
@@ -107,32 +105,6 @@ def _table(d: dict[str, Any], key: str, source: str) -> dict[str, Any]:
     if not isinstance(v, dict):
         raise ConfigError(f"{source}: [{key}] must be a table")
     return v
-
-
-def _trajectory(t: dict[str, Any], source: str) -> Trajectory:
-    kind = t.get("type", "helix")
-    if kind not in _TRAJ:
-        raise ConfigError(f"{source}: [trajectory].type = {kind!r}: must be one of {sorted(_TRAJ)}")
-    cls = _TRAJ[kind]
-    kwargs: dict[str, Any] = {}
-    names = set(cls.__dataclass_fields__)
-    for k, v in t.items():
-        if k == "type":
-            continue
-        if k not in names:
-            raise ConfigError(f"{source}: [trajectory].{k}: unknown for type {kind!r}; "
-                              f"allowed: {', '.join(sorted(names))}")
-        if isinstance(v, list):
-            if len(v) != 3 or not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
-                raise ConfigError(f"{source}: [trajectory].{k}: expected 3 finite numbers")
-            kwargs[k] = tuple(float(x) for x in v)
-        elif isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
-            kwargs[k] = float(v)
-        else:
-            raise ConfigError(f"{source}: [trajectory].{k}: expected a number, got {v!r}")
-    if kind == "line" and kwargs.get("ramp_s", 2.0) <= 0:
-        raise ConfigError(f"{source}: [trajectory].ramp_s: must be > 0")
-    return cls(**kwargs)
 
 
 def scenario_from_dict(d: dict[str, Any], source: str) -> Scenario:
@@ -180,7 +152,7 @@ def scenario_from_dict(d: dict[str, Any], source: str) -> Scenario:
         run=run,
         airframe=airframe,
         actuators=actuators,
-        trajectory=_trajectory(_table(d, "trajectory", source), source),
+        trajectory=trajectory_from_table(_table(d, "trajectory", source), source),
         disturbance_tables=tuple(dist),
         sensors=sensor_config_from_dict(_table(d, "sensors", source), f"{source}: [sensors]"),
         estimator_enabled=enabled,

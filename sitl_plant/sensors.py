@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -276,11 +276,14 @@ class SensorSuite:
         return len(self._queue)
 
     # ---- the hot path ----------------------------------------------------------------------
-    def poll(self, t_s: float, state: RigidBodyState, out: PlantOutput) -> list[Measurement]:
+    def poll(self, t_s: float, state: RigidBodyState | Callable[[], RigidBodyState],
+             out: PlantOutput | Callable[[], PlantOutput]) -> list[Measurement]:
         """Take the samples due by ``t_s`` from the truth and return those released by ``t_s``.
 
-        ``state`` and ``out`` are the truth at ``t_s``. Returned in release order (ties: in
-        the order taken, IMU before ATTITUDE before LOCAL_POSITION). Arrays are fresh.
+        ``state`` and ``out`` are the truth at ``t_s``, or zero-argument callables returning
+        them, called only when a sample that needs them is taken (so a caller need not build
+        objects nobody reads). Returned in release order (ties: in the order taken, IMU
+        before ATTITUDE before LOCAL_POSITION). Arrays are fresh.
         """
         if t_s < self._next_event:
             return []
@@ -314,19 +317,24 @@ class SensorSuite:
             self._next_sample[i] = self._k[i] / rate
         self._started = True
 
-    def _take(self, i: int, t_k: float, state: RigidBodyState, out: PlantOutput
-              ) -> Measurement:
+    def _take(self, i: int, t_k: float, state: RigidBodyState | Callable[[], RigidBodyState],
+              out: PlantOutput | Callable[[], PlantOutput]) -> Measurement:
+        if callable(state):
+            state = state()
         if i == 0:
             n = self._imu.next()
+            if callable(out):
+                out = out()
             return ImuSample(time_s=t_k, accel_frd_m_s2=out.specific_force_frd_m_s2 + n[0:3],
                              gyro_frd_rad_s=state.omega_frd_rad_s + n[3:6])
         if i == 1:
-            n = self._att.next()
-            eul = quat_to_euler(state.q_wxyz) + n[0:3]
-            eul[0] = _wrap(float(eul[0]))
-            eul[2] = _wrap(float(eul[2]))
-            return AttitudeSample(time_s=t_k, euler_rad=eul,
-                                  omega_frd_rad_s=state.omega_frd_rad_s + n[3:6])
+            n0, n1, n2, n3, n4, n5 = self._att.next().tolist()
+            roll, pitch, yaw = quat_to_euler(state.q_wxyz).tolist()
+            wx, wy, wz = state.omega_frd_rad_s.tolist()
+            # Scalar adds: the same IEEE sums as the numpy ones, without the per-call cost.
+            return AttitudeSample(
+                time_s=t_k, euler_rad=np.array((_wrap(roll + n0), pitch + n1, _wrap(yaw + n2))),
+                omega_frd_rad_s=np.array((wx + n3, wy + n4, wz + n5)))
         n = self._pos.next()
         return PositionSample(time_s=t_k, pos_ned_m=state.pos_ned_m + n[0:3],
                               vel_ned_m_s=state.vel_ned_m_s + n[3:6])

@@ -14,7 +14,13 @@ import numpy as np
 
 from companion.params import ParamGroup, param
 from companion.types import ActuatorCommand, Measurement
-from sitl_plant.physics import ExternalInputs, Plant, PlantOutput, RigidBodyState
+from sitl_plant.physics import (
+    ZERO_EXTERNAL_VALUES,
+    ExternalInputs,
+    Plant,
+    PlantOutput,
+    RigidBodyState,
+)
 from sitl_plant.scenario import Scenario
 from sitl_plant.sensors import SensorSuite
 
@@ -33,7 +39,8 @@ class SimSwitches(ParamGroup):
 
 class Simulation:
     """Physics + disturbances + sensors of a scenario, starting ``preroll_steps`` physics steps
-    before t = 0 (disturbances act from t = 0 only). Time is an integer step count times dt,
+    before t = 0 (disturbances act from t = ``scenario_start_s`` only, at their own time
+    t − ``scenario_start_s``). Time is an integer step count times dt,
     so every run sees bit-identical sample times.
 
     The vehicle starts at rest, level, rotors at hover speed, at ``start_pos_ned_m`` (default:
@@ -50,6 +57,7 @@ class Simulation:
         preroll_steps: int = 0,
         start_pos_ned_m: np.ndarray | None = None,
         ground_z_m: float | None = None,
+        scenario_start_s: float = 0.0,
     ) -> None:
         self.scenario = scenario
         self.seed = scenario.run.seed if seed is None else seed
@@ -59,13 +67,26 @@ class Simulation:
         self.sensors = SensorSuite(scenario.sensors, seed=np.random.SeedSequence([self.seed, 1]))
         self.dt_s = scenario.physics_dt_s
         self._i0 = int(preroll_steps)
+        # The scenario's own clock (disturbance profiles, gusts, valve ramps) starts here: the
+        # MAVLink runs take off first and start the experiment at this simulation time.
+        self.scenario_start_s = float(scenario_start_s)
         self.step_index = 0
         ref0 = scenario.trajectory.sample(0.0)
         start = ref0.pos_ned_m if start_pos_ned_m is None else np.asarray(start_pos_ned_m, float)
-        self.state: RigidBodyState = RigidBodyState.hover(af, start, ref0.yaw_rad)
-        self.output: PlantOutput | None = None
-        self.ext: ExternalInputs = ExternalInputs.zero()
-        self._zero = ExternalInputs.zero()
+        # The state lives as flat Python floats between steps; the RigidBodyState and the last
+        # step's PlantOutput are built on first use (`state`, `output`): the sensors need
+        # them at their sample times only, a fraction of the physics steps.
+        self._state: RigidBodyState | None = RigidBodyState.hover(af, start, ref0.yaw_rad)
+        self._y, self._w = self.plant.flatten(self._state)
+        self._output: PlantOutput | None = None
+        self._pending: tuple | None = None
+        # Bound once: handed to the sensors every step.
+        self._get_state = self._state_now
+        self._get_output = self._output_now
+        # External inputs of the last step as ExternalInputs.values(); `ext` builds the object.
+        self._ext_values = ZERO_EXTERNAL_VALUES
+        self._ext: ExternalInputs | None = ExternalInputs.zero()
+        self._zero_checked = self.plant.check_external(ZERO_EXTERNAL_VALUES)
         self._scale = disturbance_scale
         self.switches = SimSwitches()
 
@@ -83,19 +104,61 @@ class Simulation:
         """Simulation time of the current state (an integer number of physics steps)."""
         return (self.step_index - self._i0) * self.dt_s
 
+    @property
+    def state(self) -> RigidBodyState:
+        """The vehicle's ground-truth state now."""
+        if self._state is None:
+            self._state = self.plant.unflatten(self._y, self._w)
+        return self._state
+
+    def _state_now(self) -> RigidBodyState:
+        return self.state
+
+    @property
+    def ext(self) -> ExternalInputs:
+        """The external inputs of the last step (zero before the first one)."""
+        if self._ext is None:
+            self._ext = ExternalInputs.from_values(self._ext_values)
+        return self._ext
+
+    @property
+    def output(self) -> PlantOutput | None:
+        """The plant's output at the current state (from the last step; None before it)."""
+        if self._output is None and self._pending is not None:
+            self._output = self.plant.output_of(self._pending)
+        return self._output
+
+    def _output_now(self) -> PlantOutput:
+        out = self.output
+        assert out is not None
+        return out
+
     def step(self, cmd: ActuatorCommand) -> list[Measurement]:
         """Advance one physics step under ``cmd``; returns the sensor samples released by its
         end. A non-finite command raises ValueError and changes nothing."""
-        t = self.time_s
-        ext = self.disturbance.sample(t) if t >= 0.0 else self._zero
-        state, out = self.plant.step(self.state, cmd, ext, self.dt_s)
-        self.state, self.output, self.ext = state, out, ext
+        return self._step(self.plant.check_command(cmd))
+
+    def _step(self, checked_cmd: tuple) -> list[Measurement]:
+        i = self.step_index - self._i0
+        ts = i * self.dt_s - self.scenario_start_s
+        if ts >= 0.0:
+            d = self.disturbance
+            sample_values = getattr(d, "sample_values", None)  # the models' scalar fast path
+            values = sample_values(ts) if sample_values is not None else d.sample(ts).values()
+            checked_ext = self.plant.check_external(values)
+        else:
+            values, checked_ext = ZERO_EXTERNAL_VALUES, self._zero_checked
+        self._y, self._w, self._pending = self.plant.flat_step(self._y, self._w, checked_cmd,
+                                                               checked_ext, self.dt_s)
+        self._state = self._output = self._ext = None
+        self._ext_values = values
         self.step_index += 1
-        return self.sensors.poll(self.time_s, state, out)
+        return self.sensors.poll((i + 1) * self.dt_s, self._get_state, self._get_output)
 
     def advance(self, cmd: ActuatorCommand, n_steps: int) -> list[Measurement]:
         """``n_steps`` physics steps under the held ``cmd``; the samples released meanwhile."""
+        checked = self.plant.check_command(cmd)  # once: the command is held
         released: list[Measurement] = []
         for _ in range(n_steps):
-            released.extend(self.step(cmd))
+            released.extend(self._step(checked))
         return released

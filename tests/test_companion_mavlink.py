@@ -248,10 +248,11 @@ def test_heartbeat_loss_detected_when_the_plant_stops_and_streams_rerequested(ri
     assert rig.link.heartbeat_fresh(rig.now()) and rig.link.streams.all_accepted
     sent_before = rig.link.stats.commands_out
     rig.plant_running = False
-    last_hb = rig.link.autopilot.time_s
+    last_heard = rig.now()  # the plant's last telemetry arrived at the last step
     fresh = [(u.time_s, u.heartbeat_fresh, u.samples_fresh) for u in rig.run(4.0)]
     lost_at = next(t for t, f, _ in fresh if not f)
-    assert math.isclose(lost_at - last_hb, 3.0, abs_tol=0.005)  # heartbeat_timeout_s
+    # heartbeat_timeout_s after the last message of any kind (not only the last heartbeat)
+    assert math.isclose(lost_at - last_heard, 3.0, abs_tol=0.005)
     samples_lost_at = next(t for t, _, s in fresh if not s)
     assert samples_lost_at - 1.5 < 0.51
     assert rig.link.stats.heartbeat_losses == 1
@@ -562,6 +563,20 @@ def test_fly_ends_after_duration_and_connecting_times_out():
     f = Fake(connect_timeout_s=1.0)
     f.until(Phase.ABORTED, heartbeat_fresh=False)
     assert f.st.reason == "no heartbeat" and math.isclose(f.t, 1.0, abs_tol=0.01)
+
+
+def test_start_at_holds_the_start_until_then_and_times_the_trajectory_from_it():
+    f = Fake(start_at_s=12.0)
+    f.to_fly()
+    assert f.st.phase is Phase.FLY and 12.0 <= f.t <= 12.01  # held at the start until 12 s
+    assert f.st.fly_t0_s == 12.0  # trajectory time is now − 12 s exactly
+    sp = f.setpoints()[0]
+    assert sp.kind is SetpointKind.TRAJECTORY and math.isclose(sp.t_traj_s, f.t - 0.004 - 12.0,
+                                                               abs_tol=1e-9)
+    late = Fake(start_at_s=0.5)  # passed before the start was reached: starts when settled
+    late.to_fly()
+    assert late.st.fly_t0_s > 0.5 + 0.25
+    assert any(isinstance(a, Status) and "late" in a.text for a in late.actions)
 
 
 def test_goto_plan_climbs_first_and_respects_the_limits():

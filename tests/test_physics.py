@@ -13,7 +13,14 @@ from companion.geometry import GRAVITY_M_S2 as G
 from companion.geometry import euler_to_quat, quat_to_rotation
 from companion.params import ConfigError
 from companion.types import ActuatorCommand, WrenchCommand
-from sitl_plant.physics import ExternalInputs, Plant, PlantOutput, RigidBodyState
+from sitl_plant.physics import (
+    GEAR_RADIUS_M,
+    GROUND_FRICTION_MU,
+    ExternalInputs,
+    Plant,
+    PlantOutput,
+    RigidBodyState,
+)
 
 AF = load_airframe("octo_x")
 AF_NODRAG = dataclasses.replace(AF, drag_linear_n_per_m_s=np.zeros(3),
@@ -379,6 +386,168 @@ def test_ground_stops_a_falling_vehicle_and_allows_takeoff():
     assert not out.on_ground and s.pos_ned_m[2] < -1.05
 
 
+MU = GROUND_FRICTION_MU
+
+
+def test_ground_rest_with_asymmetric_rotors_stays_level_and_reads_minus_g():
+    # 90 % of hover thrust in all, but left/front rotors faster: a roll-right/pitch-up torque.
+    w = np.full(8, AF.hover_omega_rad_s)
+    pos = AF.rotor_pos_frd_m
+    w *= 1.0 + 0.08 * np.sign(-pos[:, 1]) + 0.05 * np.sign(pos[:, 0])
+    w *= math.sqrt(0.9 * AF.mass_kg * G / float(AF.effectiveness[0] @ (w * w)))
+    cmd = rotor_cmd(w)
+    f, tx, ty, tz = AF.effectiveness @ (w * w)
+    assert f == pytest.approx(0.9 * AF.mass_kg * G, rel=1e-12)
+    assert tx > 0.05 and ty > 0.03  # a real tipping torque
+    n_force = AF.mass_kg * G - f
+    assert abs(tz) < MU * n_force * GEAR_RADIUS_M  # yaw friction holds it too
+    # Without a ground the same command tips the vehicle within 0.2 s.
+    s_air, _ = run(Plant(AF, "rotors"), RigidBodyState.from_euler([0, 0, -5], [0, 0, 0.7], w),
+                   cmd, ZERO, 1e-3, 200)
+    assert abs(s_air.euler_rad[0]) > 0.1
+    plant = Plant(AF, "rotors", ground_z_m=0.5)
+    s0 = RigidBodyState.from_euler([1.0, 2.0, 0.5], [0, 0, 0.7], w)
+    s = s0
+    for _ in range(300):
+        s, out = plant.step(s, cmd, ZERO, 1e-3)
+        assert out.on_ground
+        assert np.allclose(out.specific_force_frd_m_s2, [0.0, 0.0, -G], rtol=0, atol=1e-9)
+        assert np.array_equal(out.accel_ned_m_s2, [0.0, 0.0, 0.0])
+    assert np.array_equal(s.pos_ned_m, s0.pos_ned_m)
+    assert np.array_equal(s.vel_ned_m_s, np.zeros(3))
+    assert np.array_equal(s.q_wxyz, s0.q_wxyz)
+    assert np.array_equal(s.omega_frd_rad_s, np.zeros(3))
+    # evaluate() agrees: an ideal accelerometer on the ground reads −g, no false acceleration.
+    out = plant.evaluate(s, cmd, ZERO)
+    assert np.allclose(out.specific_force_frd_m_s2, [0.0, 0.0, -G], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("push_down_n", [0.0, 2.0])
+def test_ground_lift_off_at_thrust_equal_to_weight(push_down_n):
+    plant = Plant(AF_NODRAG, "ideal", ground_z_m=0.0)
+    ext = ExternalInputs(force_ned_n=np.array([0.0, 0.0, push_down_n]))
+    lift_thrust = AF.mass_kg * G + push_down_n  # closed form: N = mg + F − T = 0
+    s = RigidBodyState.hover(AF, [0, 0, 0])
+    dthrust = 1e-3
+    thrust = lift_thrust - 0.5
+    while True:
+        s, out = plant.step(s, wrench_cmd(thrust), ext, 1e-3)
+        if s.pos_ned_m[2] < 0.0:
+            break
+        assert thrust <= lift_thrust and out.on_ground
+        thrust += dthrust
+    assert lift_thrust < thrust <= lift_thrust + dthrust
+    assert not out.on_ground and s.vel_ned_m_s[2] < 0.0
+
+
+def test_ground_lift_off_with_rotor_lag():
+    plant = Plant(AF, "rotors", ground_z_m=0.0)
+    w_hover = AF.hover_omega_rad_s
+    s = RigidBodyState.from_euler([0, 0, 0], [0, 0, 0], np.full(8, 0.8 * w_hover))
+    cmd = rotor_cmd(np.full(8, 1.2 * w_hover))
+    n_on_ground = 0
+    while True:
+        s_prev = s
+        s, out = plant.step(s, cmd, ZERO, 1e-3)
+        if s.pos_ned_m[2] < 0.0:
+            break
+        n_on_ground += 1
+        assert n_on_ground < 200 and out.on_ground
+    # Lift-off in the step in which the thrust crosses the weight.
+    w_prev = s_prev.rotor_omega_rad_s
+    assert AF.thrust_coeff_n_per_rad2_s2 * float(w_prev @ w_prev) < AF.mass_kg * G < out.thrust_n
+    assert n_on_ground > 3
+
+
+@pytest.mark.parametrize("yaw_rad", [0.0, 0.9])
+def test_ground_sliding_under_a_horizontal_force(yaw_rad):
+    plant = Plant(AF_NODRAG, "ideal", ground_z_m=0.0)
+    m = AF.mass_kg
+    thrust = 0.5 * m * G
+    n = m * G - thrust
+    s0 = RigidBodyState.hover(AF, [0, 0, 0], yaw_rad=yaw_rad)
+    # Below static friction: it stays put.
+    s, out = run(plant, s0, wrench_cmd(thrust), ExternalInputs(
+        force_ned_n=np.array([0.0, 0.99 * MU * n, 0.0])), 1e-3, 100)
+    assert np.array_equal(s.pos_ned_m, s0.pos_ned_m) and np.array_equal(s.vel_ned_m_s, [0, 0, 0])
+    # Above: slides with (F − μN)/m from rest, exact parabola.
+    direction = np.array([0.6, 0.8, 0.0])
+    force = 1.6 * MU * n
+    ext = ExternalInputs(force_ned_n=force * direction)
+    a = (force - MU * n) / m
+    s, out = run(plant, s0, wrench_cmd(thrust), ext, 1e-3, 400)
+    t = 0.4
+    assert np.allclose(s.vel_ned_m_s, a * t * direction, rtol=0, atol=1e-12)
+    assert np.allclose(s.pos_ned_m, 0.5 * a * t * t * direction, rtol=0, atol=1e-12)
+    assert np.allclose(out.accel_ned_m_s2, a * direction, atol=1e-9)
+    # The accelerometer reads the net horizontal acceleration, rotated into FRD, and −g.
+    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
+    a_frd = a * np.array([c * 0.6 + sn * 0.8, -sn * 0.6 + c * 0.8, 0.0]) + [0.0, 0.0, -G]
+    assert np.allclose(out.specific_force_frd_m_s2, a_frd, atol=1e-9)
+    assert np.allclose(s.euler_rad, [0.0, 0.0, yaw_rad], atol=1e-15)
+
+
+def test_ground_sliding_decelerates_with_kinetic_friction_and_stops():
+    plant = Plant(AF_NODRAG, "ideal", ground_z_m=0.0)
+    v0 = 2.0
+    s = RigidBodyState.from_euler([0, 0, 0], [0, 0, 0], np.zeros(8), vel_ned_m_s=[0, v0, 0])
+    decel = MU * G
+    t_stop = v0 / decel
+    dt = 1e-3
+    for k in range(1, 600):
+        s, out = plant.step(s, wrench_cmd(0.0), ZERO, dt)
+        t = k * dt
+        if t < t_stop:
+            assert s.vel_ned_m_s[1] == pytest.approx(v0 - decel * t, abs=1e-9)
+            assert out.specific_force_frd_m_s2[1] == pytest.approx(-decel, abs=1e-9)
+    assert np.array_equal(s.vel_ned_m_s, [0, 0, 0])
+    assert s.pos_ned_m[1] == pytest.approx(v0 * v0 / (2 * decel), abs=1e-9)
+    assert np.allclose(out.specific_force_frd_m_s2, [0, 0, -G], atol=1e-12)
+
+
+def test_ground_yaw_friction_torque():
+    plant = Plant(AF_NODRAG, "ideal", ground_z_m=0.0)
+    jz = AF.inertia_kg_m2[2]
+    thrust = 0.6 * AF.mass_kg * G
+    bound = MU * (AF.mass_kg * G - thrust) * GEAR_RADIUS_M
+    s0 = RigidBodyState.hover(AF, [0, 0, 0], yaw_rad=0.3)
+    s, _ = run(plant, s0, wrench_cmd(thrust, (0.5, -0.4, 0.95 * bound)), ZERO, 1e-3, 100)
+    assert np.array_equal(s.q_wxyz, s0.q_wxyz)
+    s, out = run(plant, s0, wrench_cmd(thrust, (0.0, 0.0, 2.0 * bound)), ZERO, 1e-3, 100)
+    alpha = bound / jz
+    assert s.omega_frd_rad_s[2] == pytest.approx(alpha * 0.1, rel=1e-9)
+    assert s.euler_rad[2] == pytest.approx(0.3 + 0.5 * alpha * 0.01, rel=1e-9)
+    assert out.ang_accel_frd_rad_s2[2] == pytest.approx(alpha, rel=1e-9)
+
+
+def test_ground_touch_down_shows_an_accelerometer_spike():
+    plant = Plant(AF_NODRAG, "ideal", ground_z_m=0.0)
+    m = AF.mass_kg
+    dt = 1e-3
+    # Descending at 1 m/s with thrust = weight: constant speed until it meets the ground.
+    s = RigidBodyState.from_euler([0, 0, -0.0105], [0.05, -0.03, 0.4], np.zeros(8),
+                                  vel_ned_m_s=[0, 0, 1.0])
+    cmd = wrench_cmd(m * G * 1.0)
+    outs = []
+    for _ in range(20):
+        s, out = plant.step(s, cmd, ZERO, dt)
+        outs.append(out)
+    k = next(i for i, o in enumerate(outs) if o.on_ground)
+    assert k == 10  # the step in which z crosses 0
+    spike = outs[k].specific_force_frd_m_s2
+    # Mean acceleration over that step: −(1 m/s)/dt; the force on the gear ≈ m·1/dt.
+    assert spike[2] + G == pytest.approx(-1.0 / dt, rel=0.05)
+    assert m * abs(spike[2] + G) == pytest.approx(m * 1.0 / dt, rel=0.05)
+    before = outs[k - 1].specific_force_frd_m_s2
+    assert abs(before[2]) < 2 * G  # no spike in flight
+    for o in outs[k + 1:]:
+        assert np.allclose(o.specific_force_frd_m_s2, [0, 0, -G], atol=1e-9)
+    # The gear levelled it and kept the yaw; it rests where it landed.
+    assert np.allclose(s.euler_rad[:2], 0.0, atol=1e-15)
+    assert s.euler_rad[2] == pytest.approx(0.4, abs=1e-3)
+    assert s.pos_ned_m[2] == 0.0 and np.array_equal(s.vel_ned_m_s, [0, 0, 0])
+
+
 # --------------------------------------------------------------------------------------------
 def test_external_inputs_compose_by_summation():
     a = ExternalInputs(force_ned_n=np.array([1.0, 0, 0]), wind_ned_m_s=np.array([0, 2.0, 0]))
@@ -414,3 +583,113 @@ def test_plant_configuration_errors():
         Plant(AF, "rotors", ground_z_m=float("nan"))
     p = Plant(AF, "ideal", ground_z_m=2)
     assert p.ground_z_m == 2.0 and p.actuators == "ideal" and p.airframe is AF
+
+
+# --------------------------------------------------------------------------------------------
+# A straightforward numpy reference of the free-flight step (the equations of the module
+# docstring, written the obvious way): the optimised scalar Plant.step must agree with it.
+def _ref_quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, av = a[0], a[1:]
+    bw, bv = b[0], b[1:]
+    return np.concatenate([[aw * bw - av @ bv], aw * bv + bw * av + np.cross(av, bv)])
+
+
+def _ref_wrench(af, w: np.ndarray) -> tuple[float, np.ndarray]:
+    ftau = np.asarray(af.effectiveness) @ (w * w)
+    return float(ftau[0]), ftau[1:]
+
+
+def _ref_deriv(af, y: np.ndarray, thrust_n: float, torque: np.ndarray,
+               ext: ExternalInputs) -> np.ndarray:
+    v, q, w = y[3:6], y[6:10], y[10:13]
+    m, j = af.mass_kg, np.asarray(af.inertia_kg_m2)
+    r = quat_to_rotation(q)
+    v_rel = r.T @ (v - ext.wind_ned_m_s)
+    drag = -(af.drag_linear_n_per_m_s * v_rel + af.drag_quadratic_n_per_m2_s2 * np.abs(v_rel)
+             * v_rel)
+    f_body = np.array([0.0, 0.0, -thrust_n]) + drag + ext.force_frd_n
+    acc = np.array([0.0, 0.0, G]) + (r @ f_body + ext.force_ned_n) / m + ext.accel_ned_m_s2
+    qdot = 0.5 * _ref_quat_mul(q, np.concatenate([[0.0], w]))
+    wdot = (torque + ext.torque_frd_nm - np.cross(w, j * w)) / j + ext.ang_accel_frd_rad_s2
+    return np.concatenate([v, acc, qdot, wdot])
+
+
+def _ref_step(af, actuators: str, s: RigidBodyState, cmd: ActuatorCommand,
+              ext: ExternalInputs, h: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    y0 = np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.q_wxyz, s.omega_frd_rad_s])
+    if actuators == "rotors":
+        w0 = s.rotor_omega_rad_s
+        wc = np.clip(cmd.rotor_omega_rad_s, af.omega_min_rad_s, af.omega_max_rad_s)
+        tau = np.where(wc > w0, af.tau_up_s, af.tau_down_s)
+        wrenches = [_ref_wrench(af, wc + (w0 - wc) * np.exp(-t / tau)) for t in (0, h / 2, h)]
+        rotors = wc + (w0 - wc) * np.exp(-h / tau)
+    else:
+        wrenches = [(cmd.wrench.thrust_n, cmd.wrench.torque_frd_nm)] * 3
+        rotors = s.rotor_omega_rad_s
+    k1 = _ref_deriv(af, y0, *wrenches[0], ext)
+    k2 = _ref_deriv(af, y0 + h / 2 * k1, *wrenches[1], ext)
+    k3 = _ref_deriv(af, y0 + h / 2 * k2, *wrenches[1], ext)
+    k4 = _ref_deriv(af, y0 + h * k3, *wrenches[2], ext)
+    y = y0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    y[6:10] /= np.linalg.norm(y[6:10])
+    d = _ref_deriv(af, y, *wrenches[2], ext)
+    r = quat_to_rotation(y[6:10])
+    v_rel = r.T @ (y[3:6] - ext.wind_ned_m_s)
+    out = {
+        "specific_force_frd_m_s2": r.T @ (d[3:6] - [0.0, 0.0, G]),
+        "accel_ned_m_s2": d[3:6],
+        "ang_accel_frd_rad_s2": d[10:13],
+        "thrust_n": wrenches[2][0],
+        "torque_frd_nm": wrenches[2][1],
+        "drag_frd_n": -(af.drag_linear_n_per_m_s * v_rel
+                        + af.drag_quadratic_n_per_m2_s2 * np.abs(v_rel) * v_rel),
+    }
+    return y, rotors, out
+
+
+def _random_case(rng: np.random.Generator):
+    s = RigidBodyState.from_euler(
+        rng.uniform(-10, 10, 3), rng.uniform([-1.2, -1.2, -np.pi], [1.2, 1.2, np.pi]),
+        rng.uniform(100, 1100, 8), vel_ned_m_s=rng.uniform(-8, 8, 3),
+        omega_frd_rad_s=rng.uniform(-4, 4, 3))
+    cmd = rotor_cmd(rng.uniform(0, 1300, 8))
+    ext = ExternalInputs(*(rng.normal(0, sd, 3) for sd in (2.0, 1.0, 1.0, 0.05, 2.0, 6.0)))
+    return s, cmd, ext
+
+
+@pytest.mark.parametrize("actuators", ["rotors", "ideal"])
+def test_step_matches_a_straightforward_numpy_reference(actuators):
+    rng = np.random.default_rng(20261214)
+    for case in range(200):
+        s, cmd, ext = _random_case(rng)
+        h = (1e-3, 4e-3, 0.02)[case % 3]
+        plant = Plant(AF, actuators, ground_z_m=None if case % 2 else 50.0)  # ground far below
+        s1, out = plant.step(s, cmd, ext, h)
+        y_ref, rotors_ref, out_ref = _ref_step(AF, actuators, s, cmd, ext, h)
+        y = np.concatenate([s1.pos_ned_m, s1.vel_ned_m_s, s1.q_wxyz, s1.omega_frd_rad_s])
+        assert np.allclose(y, y_ref, rtol=1e-12, atol=1e-12), case
+        assert np.allclose(s1.rotor_omega_rad_s, rotors_ref, rtol=1e-12, atol=0), case
+        for name, ref in out_ref.items():
+            assert np.allclose(getattr(out, name), ref, rtol=1e-12, atol=1e-11), (case, name)
+        assert not out.on_ground
+
+
+def test_flat_step_and_deferred_output_equal_step_bit_for_bit():
+    rng = np.random.default_rng(7)
+    for case in range(60):
+        s, cmd, ext = _random_case(rng)
+        ground = float(s.pos_ned_m[2] + rng.uniform(-0.05, 0.2)) if case % 2 else None
+        plant = Plant(AF, ("rotors", "ideal")[case % 3 == 0], ground_z_m=ground)
+        s1, out = plant.step(s, cmd, ext, 1e-3)
+        y, w = plant.flatten(s)
+        y1, w1, pending = plant.flat_step(y, w, plant.check_command(cmd),
+                                          plant.check_external(ext.values()), 1e-3)
+        assert state_vector(plant.unflatten(y1, w1)).tobytes() == state_vector(s1).tobytes()
+        out2 = plant.output_of(pending)
+        for f in dataclasses.fields(PlantOutput):
+            assert np.array_equal(getattr(out2, f.name), getattr(out, f.name)), f.name
+    assert ExternalInputs.from_values(ext.values()).values() == ext.values()
+    with pytest.raises(ValueError, match="non-finite"):
+        plant.check_external((0.0,) * 17 + (math.nan,))
+    with pytest.raises(ValueError, match="18"):
+        plant.check_external((0.0,) * 3)

@@ -13,8 +13,6 @@ from pymavlink import mavutil
 SCRIPT = str(Path(sys.executable).parent / "sitl-plant")
 
 
-
-
 def links(ports: list[int]) -> list[str]:
     return ["--gcs", f"udpout://127.0.0.1:{ports[0]}", "--api", f"udpout://127.0.0.1:{ports[1]}",
             "--onboard", f"udpout://127.0.0.1:{ports[2]}"]
@@ -38,13 +36,27 @@ def test_lockstep_runs_are_byte_identical_and_readable_by_pymavlink(tmp_path):
     assert types["ATTITUDE"] > 200
 
 
+def _started(proc: subprocess.Popen) -> float:
+    """Wait for the plant's start-up line (imports done, links open); its wall time."""
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if "links:" in line:
+            return time.monotonic()
+    raise AssertionError(f"no start-up line, exit {proc.wait()}")
+
+
 def test_speed_factor_scales_wall_time():
-    t0 = time.monotonic()
-    res = subprocess.run([SCRIPT, "--speed", "4", "--duration", "4", *links(free_udp_ports(3))],
-                         capture_output=True, text=True, timeout=60)
-    wall = time.monotonic() - t0
-    assert res.returncode == 0, res.stderr
-    assert 0.9 < wall < 4.0  # 4 simulated s at 4×: ~1 s plus start-up
+    proc = subprocess.Popen([SCRIPT, "--speed", "4", "--duration", "4",
+                             *links(free_udp_ports(3))], stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = _started(proc)
+        _, err = proc.communicate(timeout=60)
+        wall = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert 0.9 < wall < 2.5  # 4 simulated s at 4×: ~1 s from the start of the loop
 
 
 def test_port_in_use_is_a_clear_error():
@@ -67,7 +79,8 @@ def test_sigint_stops_cleanly():
     proc = subprocess.Popen([SCRIPT, *links(free_udp_ports(3))], stderr=subprocess.PIPE,
                             text=True)
     try:
-        time.sleep(2.0)
+        _started(proc)
+        time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=20)
     finally:

@@ -190,6 +190,24 @@ def test_duplicates_within_the_window_are_forwarded_once():
     assert net.router.snapshot().link("autopilot").duplicates == 2
 
 
+def test_identical_frames_after_a_sequence_wrap_are_not_duplicates():
+    """A static message at a high rate (a lockstep plant on the ground): after 256 frames the
+    sender's seq wraps and the same bytes come again within the window — a new message."""
+    net = Net(dedup_window_s=0.2)
+    ap = net["autopilot"]
+    first = ap.send(ap.mav.heartbeat_encode(14, 12, 0, 0, 3))
+    for _ in range(255):
+        ap.send(ap.mav.system_time_encode(0, 1))  # 255 others: seq back to the first's
+    again = ap.send(ap.mav.heartbeat_encode(14, 12, 0, 0, 3))
+    assert again == first  # byte for byte, within the window (the fake clock stands still)
+    got = net.deliver()["gcs"]
+    assert got.count("HEARTBEAT") == 2 and len(got) == 257
+    assert net.router.duplicates == 0
+    ap.transport.send(again)  # but a network copy right after is still one
+    assert net.deliver()["gcs"] == []
+    assert net.router.duplicates == 1
+
+
 def test_unknown_message_ids_are_forwarded_untouched():
     net = Net()
     frame = bytearray(encode(mavlink2.MAVLink_heartbeat_message(14, 12, 0, 0, 3, 3), seq=3))

@@ -9,7 +9,10 @@ Nelder–Mead in log-gain space, within the declared parameter bounds, minimisin
     J = rms e_p + 0.5 · rms e_att + 10 · max(0, max e_p − 1 m)        (window as in metrics)
 
 on the scenario flown with a *tuning seed* (default 1001) that the evaluation (seed 1) never
-uses. PID: MPC_TILT_MAX is set to 45° (PX4's default, and NDOB's limit); the rate loop keeps
+uses, taking the worst J over actuation delays of 0 … ``--delay-steps`` control steps (default
+1: the command applied at once, as in process, and one step later, as across MAVLink in
+lockstep; gains tuned at zero delay alone were found to diverge with one step of delay).
+PID: MPC_TILT_MAX is set to 45° (PX4's default, and NDOB's limit); the rate loop keeps
 its loop-shaped defaults (companion/control/pid.py). Prints the [controller.*] table to paste
 into the scenario file.
 
@@ -46,14 +49,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1001, help="tuning seed (not the eval seed)")
     ap.add_argument("--evals", type=int, default=150)
     ap.add_argument("--inner", action="store_true", help="PID: tune the rate loops too")
+    ap.add_argument("--delay-steps", type=int, default=1,
+                    help="worst J over actuation delays 0..N control steps (default 1)")
     args = ap.parse_args()
     base = load_scenario(args.scenario)
     ctrl = args.controller
     tuned = TUNED[ctrl] + (INNER if args.inner and ctrl == "pid" else ())
+    # from the declared defaults (PX4's for the PID), not from the scenario's tuned values
     if ctrl == "pid":
-        start = dataclasses.replace(base.pid, tilt_max_deg=45.0)
+        start = dataclasses.replace(type(base.pid)(), tilt_max_deg=45.0)
     else:
-        start = base.ndob
+        start = type(base.ndob)()
     x0 = np.log([max(getattr(start, f), 0.05) for f in tuned])
     best: dict = {"j": math.inf}
 
@@ -71,13 +77,19 @@ def main() -> None:
     def cost(x: np.ndarray) -> float:
         g = gains_of(x)
         sc = dataclasses.replace(base, **{ctrl: g})
-        try:
-            m = run_inproc(sc, ctrl, seed=args.seed).metrics
-        except ValueError:
-            return 1e3
-        j = m.rms_pos_error_m + 0.5 * m.rms_att_error_rad + 10 * max(0.0, m.max_pos_error_m - 1)
-        if not math.isfinite(j):
-            j = 1e3
+        j, m = -math.inf, None
+        for delay in range(args.delay_steps + 1):
+            try:
+                md = run_inproc(sc, ctrl, seed=args.seed, actuation_delay_steps=delay).metrics
+            except ValueError:
+                return 1e3
+            jd = (md.rms_pos_error_m + 0.5 * md.rms_att_error_rad
+                  + 10 * max(0.0, md.max_pos_error_m - 1))
+            if not math.isfinite(jd):
+                return 1e3
+            if jd > j:
+                j, m = jd, md
+        assert m is not None
         if j < best["j"]:
             best.update(j=j, gains=g, metrics=m)
             print(f"J={j:.4f} rms_p={m.rms_pos_error_m:.4f} max_p={m.max_pos_error_m:.4f} "
@@ -89,8 +101,8 @@ def main() -> None:
                       np.vstack([x0] + [x0 + 0.5 * np.eye(len(x0))[i] for i in range(len(x0))])})
     g = best["gains"]
     print(f"\n[controller.{ctrl}]  # tools/tune.py --controller {ctrl} --scenario "
-          f"{args.scenario} --seed {args.seed} --evals {args.evals}"
-          f"{' --inner' if args.inner else ''}: J = {best['j']:.4f}")
+          f"{args.scenario} --seed {args.seed} --evals {args.evals} --delay-steps "
+          f"{args.delay_steps}{' --inner' if args.inner else ''}: J = {best['j']:.4f}")
     extra = (*(PITCH_OF[f] for f in tuned if f in PITCH_OF), "tilt_max_deg") \
         if ctrl == "pid" else ()
     for f in (*tuned, *extra):

@@ -47,6 +47,10 @@ class Allocator:
     omega_max_rad_s: float
     _pinv: np.ndarray = field(init=False, repr=False)
     _thrust_share: float = field(init=False, repr=False)
+    # Hot-path copies (Python floats: numpy's per-call overhead dominates on 8-vectors).
+    _cols: tuple = field(init=False, repr=False, compare=False)  # M† columns τx, τy, τz
+    _lo: float = field(init=False, repr=False, compare=False)  # ω_min²
+    _hi: float = field(init=False, repr=False, compare=False)  # ω_max²
 
     def __post_init__(self) -> None:
         m = np.asarray(self.effectiveness, dtype=float)
@@ -61,6 +65,9 @@ class Allocator:
         object.__setattr__(self, "effectiveness", m)
         object.__setattr__(self, "_pinv", pinv)
         object.__setattr__(self, "_thrust_share", float(share[0]))
+        object.__setattr__(self, "_cols", tuple(tuple(c) for c in pinv[:, 1:4].T.tolist()))
+        object.__setattr__(self, "_lo", float(self.omega_min_rad_s) ** 2)
+        object.__setattr__(self, "_hi", float(self.omega_max_rad_s) ** 2)
 
     @property
     def pinv(self) -> np.ndarray:
@@ -69,38 +76,50 @@ class Allocator:
 
     def allocate(self, thrust_n: float, torque_frd_nm: np.ndarray) -> Allocation:
         """Rotor speeds for the requested collective thrust (N) and body torque (N·m)."""
-        lo = self.omega_min_rad_s**2
-        hi = self.omega_max_rad_s**2
-        p = self._pinv
-        rp = p[:, 1] * float(torque_frd_nm[0]) + p[:, 2] * float(torque_frd_nm[1])
-        yaw = p[:, 3] * float(torque_frd_nm[2])
-        base = self._thrust_share * thrust_n
-        rp_min, rp_max = float(rp.min()), float(rp.max())
+        tx, ty, tz = _floats3(torque_frd_nm)
+        lo, hi = self._lo, self._hi
+        p1, p2, p3 = self._cols
+        # Python floats over the N rotors, and comparisons rather than min()/max() calls in the
+        # loops (each builtin call costs ~0.1 µs); NaN behaves as with np.clip.
+        rp = [a * tx + b * ty for a, b in zip(p1, p2, strict=True)]
+        base = self._thrust_share * float(thrust_n)
+        rp_min, rp_max = min(rp), max(rp)
         spread = rp_max - rp_min
         rp_scale = 1.0
         if spread > hi - lo:
             rp_scale = (hi - lo) / spread
-            rp = rp * rp_scale
+            rp = [r * rp_scale for r in rp]
             rp_min *= rp_scale
             rp_max *= rp_scale
         shifted = min(max(base, lo - rp_min), hi - rp_max)
-        t = shifted + rp
-        # Largest λ ∈ [0, 1] with lo ≤ t + λ·yaw ≤ hi on every rotor.
+        # Usual case first: the whole yaw request fits (λ = 1, and the clip changes nothing).
         lam = 1.0
-        for ti, yi in zip(t.tolist(), yaw.tolist(), strict=True):
-            if yi > 0.0:
-                lam = min(lam, (hi - ti) / yi)
-            elif yi < 0.0:
-                lam = min(lam, (lo - ti) / yi)
-        lam = max(lam, 0.0)
-        omega_sq = np.clip(t + lam * yaw, lo, hi)
-        w = self.effectiveness @ omega_sq
+        sq = [shifted + r + c * tz for r, c in zip(rp, p3, strict=True)]
+        if not (min(sq) >= lo and max(sq) <= hi):
+            # Largest λ ∈ [0, 1] with lo ≤ t + λ·yaw ≤ hi on every rotor (t = shifted + rp).
+            for r, c in zip(rp, p3, strict=True):
+                yi = c * tz
+                if yi > 0.0:
+                    q = (hi - (shifted + r)) / yi
+                    if q < lam:
+                        lam = q
+                elif yi < 0.0:
+                    q = (lo - (shifted + r)) / yi
+                    if q < lam:
+                        lam = q
+            if lam < 0.0:
+                lam = 0.0
+            # The final clip guards against rounding.
+            sq = [lo if (v := shifted + r + lam * (c * tz)) < lo else (hi if v > hi else v)
+                  for r, c in zip(rp, p3, strict=True)]
+        omega_sq = np.array(sq)
+        f, mx, my, mz = (self.effectiveness @ omega_sq).tolist()
         return Allocation(
-            omega_rad_s=np.sqrt(omega_sq),
-            achieved=WrenchCommand(float(w[0]), w[1:4].copy()),
-            rp_scale=rp_scale,
-            yaw_scale=lam,
-            thrust_shifted=not math.isclose(shifted, base, rel_tol=1e-12, abs_tol=1e-9),
+            np.sqrt(omega_sq),
+            WrenchCommand(f, np.array((mx, my, mz))),
+            rp_scale,
+            lam,
+            not math.isclose(shifted, base, rel_tol=1e-12, abs_tol=1e-9),
         )
 
     def wrench_of(self, omega_rad_s: np.ndarray) -> WrenchCommand:
@@ -129,6 +148,12 @@ class MotorModel:
         a = np.where(cmd_rad_s >= omega_rad_s, a_up, a_dn)
         return cmd_rad_s + (omega_rad_s - cmd_rad_s) * a
 
+    def coefficients(self, dt_s: float) -> tuple[float, float]:
+        """(a_up, a_down): ``ω(dt) = cmd + (ω0 − cmd)·a``, a_up where cmd ≥ ω0 (as predict)."""
+        a_up = math.exp(-dt_s / self.tau_up_s) if self.tau_up_s > 0 else 0.0
+        a_dn = math.exp(-dt_s / self.tau_down_s) if self.tau_down_s > 0 else 0.0
+        return a_up, a_dn
+
 
 @dataclass(frozen=True)
 class UnlimitedAllocator:
@@ -141,11 +166,12 @@ class UnlimitedAllocator:
         object.__setattr__(self, "_pinv", np.linalg.pinv(np.asarray(self.effectiveness, float)))
 
     def allocate(self, thrust_n: float, torque_frd_nm: np.ndarray) -> Allocation:
-        w = np.array([thrust_n, torque_frd_nm[0], torque_frd_nm[1], torque_frd_nm[2]], float)
-        omega_sq = self._pinv @ w
+        tx, ty, tz = _floats3(torque_frd_nm)
+        f = float(thrust_n)
+        omega_sq = self._pinv @ np.array((f, tx, ty, tz))
         return Allocation(
             omega_rad_s=np.sqrt(np.maximum(omega_sq, 0.0)),
-            achieved=WrenchCommand(float(thrust_n), np.array(torque_frd_nm, dtype=float)),
+            achieved=WrenchCommand(f, np.array((tx, ty, tz))),
             rp_scale=1.0,
             yaw_scale=1.0,
             thrust_shifted=False,
@@ -154,3 +180,10 @@ class UnlimitedAllocator:
     def wrench_of(self, omega_rad_s: np.ndarray) -> WrenchCommand:
         w = self.effectiveness @ (np.asarray(omega_rad_s, dtype=float) ** 2)
         return WrenchCommand(float(w[0]), w[1:4].copy())
+
+
+def _floats3(v: np.ndarray) -> tuple[float, float, float]:
+    """The three entries of a (3,) array or sequence as Python floats."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    return float(v[0]), float(v[1]), float(v[2])

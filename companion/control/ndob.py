@@ -31,7 +31,7 @@ from scipy.linalg import expm
 from companion.control.allocation import Allocator, MotorModel, UnlimitedAllocator
 from companion.control.base import ControlOutput, require_finite
 from companion.control.vehicle import VehicleModel
-from companion.geometry import GRAVITY_M_S2, euler_to_rotation, wrap_pi
+from companion.geometry import GRAVITY_M_S2
 from companion.params import ParamGroup, param
 from companion.types import ActuatorCommand, StateEstimate, TrajectoryPoint, WrenchCommand
 
@@ -65,6 +65,40 @@ def _observer_coeffs(k: float, dt_s: float) -> tuple[float, float, float]:
     c0 = (1.0 - a) / k
     c1 = (dt_s - c0) / (k * dt_s)
     return a, c0, c1
+
+
+# Hot paths work on Python floats: numpy's per-call overhead (~0.3–2 µs) dominates on
+# 3-vectors. Arrays are converted once at the boundary (ndarray.tolist) and built once at the
+# end; the per-(gains, vehicle, dt) constants are computed once and cached.
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+
+def _f3(v: np.ndarray) -> list[float]:
+    """A (3,) array (or sequence) as three Python numbers."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return [float(v[0]), float(v[1]), float(v[2])]
+
+
+def _clip(x: float, lim: float) -> float:
+    """np.clip(x, −lim, lim) for one float (NaN passes through)."""
+    return -lim if x < -lim else (lim if x > lim else x)
+
+
+_CONSTS: dict[tuple, tuple] = {}
+
+
+def _cached(key: tuple, owners: tuple, build):  # noqa: ANN001, ANN202 - private helper
+    """``build()`` once per key; keys hold ids, so the owners' identity is checked too."""
+    hit = _CONSTS.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], owners, strict=True)):
+        return hit[1]
+    if len(_CONSTS) >= 64:
+        _CONSTS.clear()
+    k = build()
+    _CONSTS[key] = (owners, k)
+    return k
 
 
 # ---------------------------------------------------------------- position loop (§2.1)
@@ -120,11 +154,65 @@ def limit_thrust_vector(
 
 def thrust_vector_to_attitude(u: np.ndarray, yaw_rad: float) -> tuple[float, np.ndarray]:
     """The paper's Step 2: f = |u| and [φ_d, θ_d, ψ_d] aligning R(η_d) e3 with u (u_z > 0)."""
-    ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
+    ux, uy, uz = _f3(u)
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     theta = math.atan2(ux * c + uy * s, uz)
     phi = math.atan2(math.cos(theta) * (ux * s - uy * c), uz)
-    return math.sqrt(ux * ux + uy * uy + uz * uz), np.array([phi, theta, yaw_rad])
+    return math.sqrt(ux * ux + uy * uy + uz * uz), np.array((phi, theta, float(yaw_rad)))
+
+
+def _pos_consts(gains: NdobGains, vehicle: VehicleModel, dt_s: float) -> tuple:
+    def build() -> tuple:
+        m, kp = vehicle.mass_kg, gains.kp
+        a, c0, c1 = _observer_coeffs(kp, dt_s)
+        tilt = math.radians(gains.tilt_max_deg)
+        return (m, kp, gains.k1, gains.k2, a, c0, c1 * kp * kp, kp * GRAVITY_M_S2,
+                m * GRAVITY_M_S2, gains.dp_max, vehicle.min_thrust_n * math.cos(tilt),
+                math.tan(tilt), vehicle.max_thrust_n)
+
+    return _cached((id(gains), id(vehicle), dt_s), (gains, vehicle), build)
+
+
+def _position_kernel(zp: list, vp: list, ua: list, v: list, p: list, rp: list, rv: list,
+                     ra: list, yaw: float, k: tuple) -> tuple:
+    """position_step on floats: (z_p, d̂_p, u_lim, f, φ_d, θ_d, z1, z2), vectors as tuples."""
+    m, kp, k1, k2, a, c0, ckk, kpg, mg, dp, uz_min, tan_t, f_max = k
+    vx, vy, vz = v
+    wx, wy, wz = vp
+    # Exact step of ż = −kp z + β(t), β = −kp (kp v + g e3 − u/m), for u held (ZOH, as the
+    # actuators hold it) and v linear over the interval (exact for constant disturbances).
+    zx = a * zp[0] + c0 * (-kp * (kp * wx - ua[0] / m)) - ckk * (vx - wx)
+    zy = a * zp[1] + c0 * (-kp * (kp * wy - ua[1] / m)) - ckk * (vy - wy)
+    zz = a * zp[2] + c0 * (-kp * (kp * wz - ua[2] / m) - kpg) - ckk * (vz - wz)
+    dx, dy, dz = zx + kp * vx, zy + kp * vy, zz + kp * vz
+    if dp > 0.0:  # clamp (as np.clip), keeping the observer consistent with it
+        cx, cy, cz = _clip(dx, dp), _clip(dy, dp), _clip(dz, dp)
+        zx, zy, zz = zx + (cx - dx), zy + (cy - dy), zz + (cz - dz)
+        dx, dy, dz = cx, cy, cz
+    z1x, z1y, z1z = p[0] - rp[0], p[1] - rp[1], p[2] - rp[2]
+    ex, ey, ez = vx - rv[0], vy - rv[1], vz - rv[2]
+    z2x, z2y, z2z = ex + k1 * z1x, ey + k1 * z1y, ez + k1 * z1z
+    ux = m * (z1x + k2 * z2x + dx - ra[0] + k1 * ex)
+    uy = m * (z1y + k2 * z2y + dy - ra[1] + k1 * ey)
+    uz = m * (z1z + k2 * z2z + dz - ra[2] + k1 * ez) + mg
+    # limit_thrust_vector, inlined
+    if uz < uz_min:
+        uz = uz_min
+    h = math.hypot(ux, uy)
+    h_max = uz * tan_t
+    if h > h_max:
+        ux, uy = ux * h_max / h, uy * h_max / h
+    n = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if n > f_max:
+        s = f_max / n
+        ux, uy, uz = ux * s, uy * s, uz * s
+    # thrust_vector_to_attitude, inlined
+    c, s = math.cos(yaw), math.sin(yaw)
+    theta = math.atan2(ux * c + uy * s, uz)
+    phi = math.atan2(math.cos(theta) * (ux * s - uy * c), uz)
+    f = math.sqrt(ux * ux + uy * uy + uz * uz)
+    return ((zx, zy, zz), (dx, dy, dz), (ux, uy, uz), f, phi, theta,
+            (z1x, z1y, z1z), (z2x, z2y, z2z))
 
 
 def position_step(
@@ -138,30 +226,17 @@ def position_step(
 ) -> tuple[PositionLoopState, PositionLoopOutput]:
     """Update the position NDO with the thrust vector that acted since the last step
     (``u_applied_ned_n``, N), then compute the virtual control u and η_d."""
-    m, kp, k1, k2 = vehicle.mass_kg, gains.kp, gains.k1, gains.k2
-    v = est.vel_ned_m_s
-    # Exact step of ż = −kp z + β(t), β = −kp (kp v + g e3 − u/m), for u held (ZOH, as the
-    # actuators hold it) and v linear over the interval (exact for constant disturbances).
-    a, c0, c1 = _observer_coeffs(kp, dt_s)
-    beta0 = -kp * (kp * state.vel_prev_ned_m_s - u_applied_ned_n / m)
-    beta0[2] -= kp * GRAVITY_M_S2
-    z_p = a * state.z_p + c0 * beta0 - (c1 * kp * kp) * (v - state.vel_prev_ned_m_s)
-    d_hat = z_p + kp * v
-    if gains.dp_max > 0.0:
-        clipped = np.clip(d_hat, -gains.dp_max, gains.dp_max)
-        z_p = z_p + (clipped - d_hat)  # keep the observer consistent with the clamp
-        d_hat = clipped
-    z1 = est.pos_ned_m - ref.pos_ned_m
-    ev = v - ref.vel_ned_m_s
-    z2 = ev + k1 * z1
-    u = m * (z1 + k2 * z2 + d_hat - ref.acc_ned_m_s2 + k1 * ev)
-    u[2] += m * GRAVITY_M_S2
-    u_lim = limit_thrust_vector(
-        u, math.radians(gains.tilt_max_deg), vehicle.min_thrust_n, vehicle.max_thrust_n
+    v = _f3(est.vel_ned_m_s)
+    yaw = float(ref.yaw_rad)
+    zp, d, u, f, phi, theta, z1, z2 = _position_kernel(
+        _f3(state.z_p), _f3(state.vel_prev_ned_m_s), _f3(u_applied_ned_n), v,
+        _f3(est.pos_ned_m), _f3(ref.pos_ned_m), _f3(ref.vel_ned_m_s), _f3(ref.acc_ned_m_s2),
+        yaw, _pos_consts(gains, vehicle, dt_s),
     )
-    f, euler_d = thrust_vector_to_attitude(u_lim, ref.yaw_rad)
-    new_state = PositionLoopState(z_p=z_p, vel_prev_ned_m_s=v.copy(), u_prev_ned_n=u_lim)
-    return new_state, PositionLoopOutput(u_lim, f, euler_d, d_hat, z1, z2)
+    u_lim = np.array(u)
+    new_state = PositionLoopState(np.array(zp), np.array(v, dtype=float), u_lim)
+    return new_state, PositionLoopOutput(u_lim, f, np.array((phi, theta, yaw)), np.array(d),
+                                         np.array(z1), np.array(z2))
 
 
 # ---------------------------------------------------------------- attitude loop (§2.2)
@@ -209,6 +284,10 @@ class CommandFilter:
         object.__setattr__(self, "_phi_x", phi[:2, :2].copy())
         object.__setattr__(self, "_phi_u", phi[:2, 2].copy())
         object.__setattr__(self, "_phi_r", phi[:2, 3].copy() / h)  # per unit input change
+        (x00, x01), (x10, x11) = self._phi_x.tolist()
+        (u0, u1), (r0, r1) = self._phi_u.tolist(), self._phi_r.tolist()
+        object.__setattr__(self, "_fk", (x00, x01, x10, x11, u0, u1, r0, r1, wn * wn,
+                                         2.0 * z * wn))
 
     @staticmethod
     def initial(eta_rad: np.ndarray) -> np.ndarray:
@@ -220,17 +299,32 @@ class CommandFilter:
 
     def step(self, x: np.ndarray, eta_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Advance the (3,3) state one dt to input η_d (3,); returns (new state, η̈_c (3,))."""
-        eta_c, u_prev = x[0], x[2]
-        u0 = eta_c + wrap_pi(u_prev - eta_c)  # continuous-angle inputs near η_c
-        u1 = eta_c + wrap_pi(eta_d - eta_c)
-        xy = self._phi_x @ x[:2] + np.outer(self._phi_u, u0) + np.outer(self._phi_r, u1 - u0)
-        wn, z = self.wn_rad_s, self.zeta
-        acc = wn * wn * (u1 - xy[0]) - 2.0 * z * wn * xy[1]
-        x_new = np.empty((3, 3))
-        x_new[0] = wrap_pi(xy[0])
-        x_new[1] = xy[1]
-        x_new[2] = eta_d
-        return x_new, acc
+        ed = _f3(eta_d)
+        eta_c, rate_c, acc = _filter_kernel(np.asarray(x, dtype=float).tolist(), ed, self._fk)
+        return np.array((eta_c, rate_c, ed), dtype=float), np.array(acc)
+
+
+def _filter_kernel(x: list, eta_d: list, fk: tuple) -> tuple[tuple, tuple, tuple]:
+    """CommandFilter.step on floats: x the state rows, returns (η_c, η̇_c, η̈_c) tuples."""
+    (ex, ey, ez), (rx, ry, rz), (px, py, pz) = x
+    dx, dy, dz = eta_d
+    x00, x01, x10, x11, pu0, pu1, pr0, pr1, wn2, zw2 = fk
+    pi, two_pi = _PI, _TWO_PI
+    # continuous-angle inputs near η_c: previous (u0) and new (u1)
+    ux, uy, uz = (ex + (pi - (pi - (px - ex)) % two_pi), ey + (pi - (pi - (py - ey)) % two_pi),
+                  ez + (pi - (pi - (pz - ez)) % two_pi))
+    vx, vy, vz = (ex + (pi - (pi - (dx - ex)) % two_pi), ey + (pi - (pi - (dy - ey)) % two_pi),
+                  ez + (pi - (pi - (dz - ez)) % two_pi))
+    # [η_c, η̇_c]⁺ = Φx [η_c, η̇_c] + Φu u0 + Φr (u1 − u0)
+    ax = x00 * ex + x01 * rx + pu0 * ux + pr0 * (vx - ux)
+    ay = x00 * ey + x01 * ry + pu0 * uy + pr0 * (vy - uy)
+    az = x00 * ez + x01 * rz + pu0 * uz + pr0 * (vz - uz)
+    bx = x10 * ex + x11 * rx + pu1 * ux + pr1 * (vx - ux)
+    by = x10 * ey + x11 * ry + pu1 * uy + pr1 * (vy - uy)
+    bz = x10 * ez + x11 * rz + pu1 * uz + pr1 * (vz - uz)
+    return ((pi - (pi - ax) % two_pi, pi - (pi - ay) % two_pi, pi - (pi - az) % two_pi),
+            (bx, by, bz),
+            (wn2 * (vx - ax) - zw2 * bx, wn2 * (vy - ay) - zw2 * by, wn2 * (vz - az) - zw2 * bz))
 
 
 def attitude_init(
@@ -239,6 +333,42 @@ def attitude_init(
     w = np.array(est.omega_frd_rad_s, dtype=float)
     return AttitudeLoopState(z_eta=-gains.keta * w, omega_prev_frd_rad_s=w,
                              cf_x=CommandFilter.initial(euler_d_rad))
+
+
+def _att_consts(gains: NdobGains, vehicle: VehicleModel, dt_s: float) -> tuple:
+    def build() -> tuple:
+        ke = gains.keta
+        a, c0, c1 = _observer_coeffs(ke, dt_s)
+        return (vehicle.jx, vehicle.jy, vehicle.jz, ke, gains.k3, gains.k4, a, c0,
+                c1 * ke * ke, gains.deta_max)
+
+    return _cached((id(gains), id(vehicle), dt_s, "att"), (gains, vehicle), build)
+
+
+def _attitude_kernel(ze: list, wp: list, ta: list, w: list, eta: list, cf_x: list,
+                     eta_d: list, k: tuple, fk: tuple) -> tuple:
+    """attitude_step on floats: (z_η, d̂_η, η_c, η̇_c, η̈_c, τ, ζ1)."""
+    jx, jy, jz, ke, k3, k4, a, c0, ckk, de = k
+    wx, wy, wz = w
+    qx, qy, qz = wp
+    zx = a * ze[0] + c0 * (-ke * (ke * qx + ta[0] / jx)) - ckk * (wx - qx)
+    zy = a * ze[1] + c0 * (-ke * (ke * qy + ta[1] / jy)) - ckk * (wy - qy)
+    zz = a * ze[2] + c0 * (-ke * (ke * qz + ta[2] / jz)) - ckk * (wz - qz)
+    dx, dy, dz = zx + ke * wx, zy + ke * wy, zz + ke * wz
+    if de > 0.0:
+        cx, cy, cz = _clip(dx, de), _clip(dy, de), _clip(dz, de)
+        zx, zy, zz = zx + (cx - dx), zy + (cy - dy), zz + (cz - dz)
+        dx, dy, dz = cx, cy, cz
+    eta_c, rate_c, acc = _filter_kernel(cf_x, eta_d, fk)
+    pi, two_pi = _PI, _TWO_PI
+    e1x = pi - (pi - (eta[0] - eta_c[0])) % two_pi
+    e1y = pi - (pi - (eta[1] - eta_c[1])) % two_pi
+    e1z = pi - (pi - (eta[2] - eta_c[2])) % two_pi
+    ewx, ewy, ewz = wx - rate_c[0], wy - rate_c[1], wz - rate_c[2]
+    tx = jx * (-e1x - k4 * (ewx + k3 * e1x) + acc[0] - k3 * ewx - dx)
+    ty = jy * (-e1y - k4 * (ewy + k3 * e1y) + acc[1] - k3 * ewy - dy)
+    tz = jz * (-e1z - k4 * (ewz + k3 * e1z) + acc[2] - k3 * ewz - dz)
+    return (zx, zy, zz), (dx, dy, dz), eta_c, rate_c, acc, (tx, ty, tz), (e1x, e1y, e1z)
 
 
 def attitude_step(
@@ -253,26 +383,17 @@ def attitude_step(
 ) -> tuple[AttitudeLoopState, AttitudeLoopOutput]:
     """Update the attitude NDO with the torque that acted since the last step, filter η_d,
     and compute the torque law."""
-    j = vehicle.inertia_kg_m2
-    ke, k3, k4 = gains.keta, gains.k3, gains.k4
-    w = est.omega_frd_rad_s
-    a, c0, c1 = _observer_coeffs(ke, dt_s)  # same exact step as the position observer
-    beta0 = -ke * (ke * state.omega_prev_frd_rad_s + torque_applied_frd_nm / j)
-    z_eta = a * state.z_eta + c0 * beta0 - (c1 * ke * ke) * (w - state.omega_prev_frd_rad_s)
-    d_hat = z_eta + ke * w
-    if gains.deta_max > 0.0:
-        clipped = np.clip(d_hat, -gains.deta_max, gains.deta_max)
-        z_eta = z_eta + (clipped - d_hat)
-        d_hat = clipped
-    cf_x, eta_acc_c = cmd_filter.step(state.cf_x, euler_d_rad)
-    eta_c, eta_rate_c = cf_x[0], cf_x[1]
-    zeta1 = wrap_pi(est.euler_rad - eta_c)
-    ew = w - eta_rate_c
-    zeta2 = ew + k3 * zeta1
-    tau = j * (-zeta1 - k4 * zeta2 + eta_acc_c - k3 * ew - d_hat)
-    new_state = AttitudeLoopState(z_eta=z_eta, omega_prev_frd_rad_s=w.copy(), cf_x=cf_x)
-    return new_state, AttitudeLoopOutput(tau, eta_c.copy(), eta_rate_c.copy(), eta_acc_c,
-                                         d_hat, zeta1)
+    w = _f3(est.omega_frd_rad_s)
+    ed = _f3(euler_d_rad)
+    ze, d, eta_c, rate_c, acc, tau, z1 = _attitude_kernel(
+        _f3(state.z_eta), _f3(state.omega_prev_frd_rad_s), _f3(torque_applied_frd_nm), w,
+        _f3(est.euler_rad), state.cf_x.tolist(), ed, _att_consts(gains, vehicle, dt_s),
+        cmd_filter._fk,
+    )
+    new_state = AttitudeLoopState(np.array(ze), np.array(w, dtype=float),
+                                  np.array((eta_c, rate_c, ed), dtype=float))
+    return new_state, AttitudeLoopOutput(np.array(tau), np.array(eta_c), np.array(rate_c),
+                                         np.array(acc), np.array(d), np.array(z1))
 
 
 # ---------------------------------------------------------------- the cascade (§2.3)
@@ -302,6 +423,16 @@ class NdobController:
         object.__setattr__(
             self, "cmd_filter", CommandFilter(self.gains.cf_wn, self.gains.cf_zeta, self.dt_s)
         )
+        object.__setattr__(self, "_k_dt", (float(self.dt_s), self._consts(float(self.dt_s))))
+        eff = getattr(self.allocator, "effectiveness", None)  # M, for the realised wrench
+        object.__setattr__(self, "_eff", eff if isinstance(eff, np.ndarray) else None)
+
+    def _consts(self, dt: float) -> tuple:
+        """Per-dt constants: position, attitude, motor-lag coefficients (full and half step)."""
+        m = self.motor
+        lag = None if m.instantaneous else m.coefficients(dt) + m.coefficients(0.5 * dt)
+        return (_pos_consts(self.gains, self.vehicle, dt),
+                _att_consts(self.gains, self.vehicle, dt), lag)
 
     def init(self, est: StateEstimate) -> NdobState:
         require_finite("ndob.init", est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
@@ -320,47 +451,84 @@ class NdobController:
     def step(
         self, state: NdobState, est: StateEstimate, ref: TrajectoryPoint, dt_s: float
     ) -> tuple[NdobState, ControlOutput]:
-        require_finite("ndob.step", est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
-                       est.omega_frd_rad_s, ref.pos_ned_m, ref.vel_ned_m_s, ref.acc_ned_m_s2,
-                       ref.yaw_rad, dt_s)
+        p, v = _f3(est.pos_ned_m), _f3(est.vel_ned_m_s)
+        eta, w = _f3(est.euler_rad), _f3(est.omega_frd_rad_s)
+        rp, rv, ra = _f3(ref.pos_ned_m), _f3(ref.vel_ned_m_s), _f3(ref.acc_ned_m_s2)
+        yaw, dt = float(ref.yaw_rad), float(dt_s)
+        # One finiteness test for all inputs (NaN/inf propagate through the sum); the slow
+        # per-array check only runs, and names the culprit, when it fails.
+        if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2] + eta[0] + eta[1] + eta[2]
+                             + w[0] + w[1] + w[2] + rp[0] + rp[1] + rp[2] + rv[0] + rv[1] + rv[2]
+                             + ra[0] + ra[1] + ra[2] + yaw + dt):
+            require_finite("ndob.step", est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
+                           est.omega_frd_rad_s, ref.pos_ned_m, ref.vel_ned_m_s,
+                           ref.acc_ned_m_s2, ref.yaw_rad, dt_s)
+        dt0, k = self._k_dt
+        kpos, katt, lag = k if dt == dt0 else self._consts(dt)
         g = self.gains
         # Observer inputs (NDOB_OBS_FEED): realised = what the rotors made, the thrust along
         # the measured body z axis; commanded = what the laws asked for last step.
         if g.obs_feed == 1:
-            u_applied = state.thrust_applied_n * euler_to_rotation(est.euler_rad)[:, 2]
+            f_ap = state.thrust_applied_n
+            cf, sf = math.cos(eta[0]), math.sin(eta[0])
+            ct, st = math.cos(eta[1]), math.sin(eta[1])
+            cp, sp = math.cos(eta[2]), math.sin(eta[2])
+            # f · R(η) e3, the third column of geometry.euler_to_rotation
+            u_applied = (f_ap * (cf * st * cp + sf * sp), f_ap * (cf * st * sp - sf * cp),
+                         f_ap * (cf * ct))
         else:
-            u_applied = state.pos.u_prev_ned_n
+            u_applied = _f3(state.pos.u_prev_ned_n)
         if g.obs_feed == 0:
-            tau_applied = state.torque_requested_frd_nm
+            tau_applied = _f3(state.torque_requested_frd_nm)
         else:
-            tau_applied = state.torque_applied_frd_nm
-        pos_state, pos_out = position_step(
-            state.pos, est, ref, u_applied, dt_s, g, self.vehicle
-        )
-        att_state, att_out = attitude_step(
-            state.att, est, pos_out.euler_d_rad, tau_applied, dt_s, g, self.vehicle,
-            self.cmd_filter,
-        )
-        alloc = self.allocator.allocate(pos_out.thrust_n, att_out.torque_frd_nm)
-        if self.motor.instantaneous:
+            tau_applied = _f3(state.torque_applied_frd_nm)
+        pst, att = state.pos, state.att  # arrays made by this module: tolist() directly
+        zp, d_p, u, f, phi_d, theta_d, _, _ = _position_kernel(
+            pst.z_p.tolist(), pst.vel_prev_ned_m_s.tolist(), u_applied, v, p, rp, rv, ra, yaw,
+            kpos)
+        euler_d = (phi_d, theta_d, yaw)
+        ze, d_eta, eta_c, rate_c, _, tau, _ = _attitude_kernel(
+            att.z_eta.tolist(), att.omega_prev_frd_rad_s.tolist(), tau_applied, w, eta,
+            att.cf_x.tolist(), euler_d, katt, self.cmd_filter._fk)
+        tau_arr = np.array(tau)
+        alloc = self.allocator.allocate(f, tau_arr)
+        if lag is None:
             # No lag: what the actuators produce is what the allocation achieved.
             rotor_pred = alloc.omega_rad_s
             realised = alloc.achieved
         else:
-            w0, cmd = state.rotor_omega_pred_rad_s, alloc.omega_rad_s
-            rotor_pred = self.motor.predict(w0, cmd, dt_s)
-            w_mid = self.motor.predict(w0, cmd, 0.5 * dt_s)
-            # Interval-mean wrench (Simpson on ω², to which the wrench is linear).
-            realised = self.allocator.wrench_of(
-                np.sqrt((w0 * w0 + 4.0 * w_mid * w_mid + rotor_pred * rotor_pred) / 6.0)
-            )
-        new_state = NdobState(pos_state, att_state, rotor_pred, realised.thrust_n,
-                              realised.torque_frd_nm, att_out.torque_frd_nm)
+            # MotorModel.predict over dt and dt/2 per rotor, and the interval-mean wrench
+            # (Simpson on ω², to which the wrench is linear).
+            a_up, a_dn, h_up, h_dn = lag
+            pred, mean_sq = [], []
+            add_pred, add_sq = pred.append, mean_sq.append
+            for w0, c in zip(state.rotor_omega_pred_rad_s.tolist(),
+                             alloc.omega_rad_s.tolist(), strict=True):
+                d = w0 - c
+                if c >= w0:
+                    w1, wm = c + d * a_up, c + d * h_up
+                else:
+                    w1, wm = c + d * a_dn, c + d * h_dn
+                add_pred(w1)
+                add_sq((w0 * w0 + 4.0 * wm * wm + w1 * w1) / 6.0)
+            rotor_pred = np.array(pred)
+            eff = self._eff
+            if eff is not None:
+                wr = (eff @ np.array(mean_sq)).tolist()
+                realised = WrenchCommand(wr[0], np.array(wr[1:4]))
+            else:
+                realised = self.allocator.wrench_of(np.sqrt(np.array(mean_sq)))
+        new_state = NdobState(
+            PositionLoopState(np.array(zp), np.array(v), np.array(u)),
+            AttitudeLoopState(np.array(ze), np.array(w),
+                              np.array(eta_c + rate_c + euler_d).reshape(3, 3)),
+            rotor_pred, realised.thrust_n, realised.torque_frd_nm, tau_arr,
+        )
         out = ControlOutput(
             command=ActuatorCommand(alloc.omega_rad_s, alloc.achieved),
-            requested=WrenchCommand(pos_out.thrust_n, att_out.torque_frd_nm),
-            euler_sp_rad=pos_out.euler_d_rad,
-            d_p_hat_m_s2=pos_out.d_p_hat_m_s2,
-            d_eta_hat_rad_s2=att_out.d_eta_hat_rad_s2,
+            requested=WrenchCommand(f, tau_arr),
+            euler_sp_rad=np.array(euler_d),
+            d_p_hat_m_s2=np.array(d_p),
+            d_eta_hat_rad_s2=np.array(d_eta),
         )
         return new_state, out

@@ -27,7 +27,7 @@ public per-loop functions convert at their boundary. Non-finite inputs raise Val
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -263,7 +263,8 @@ def _position(p: Vec3, p_sp: Vec3, v_ff: Vec3, g: PidGains) -> Vec3:
         # Feedforward keeps priority (PX4's constrainXY): scale the P part so |ff + s·p| = vmax.
         ff2 = fx * fx + fy * fy
         if ff2 >= vmax * vmax:
-            k = vmax / math.sqrt(ff2)
+            # (vmax = 0 with no feedforward: the limit is zero speed, not 0/0)
+            k = vmax / math.sqrt(ff2) if ff2 > 0.0 else 0.0
             sx, sy = fx * k, fy * k
         else:
             a = vx * vx + vy * vy
@@ -272,11 +273,26 @@ def _position(p: Vec3, p_sp: Vec3, v_ff: Vec3, g: PidGains) -> Vec3:
             s = (-b + math.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
             sx, sy = fx + s * vx, fy + s * vy
     vz = g.z_p * (p_sp[2] - p[2]) + v_ff[2]
-    vz = min(max(vz, -g.z_vel_max_up_m_s), g.z_vel_max_dn_m_s)
+    vz = _clamp(vz, -g.z_vel_max_up_m_s, g.z_vel_max_dn_m_s)
     return (sx, sy, vz)
 
 
+_LIMITS: dict[tuple[int, int], tuple[PidGains, VehicleModel, tuple[float, float]]] = {}
+
+
 def _thrust_limits(g: PidGains, veh: VehicleModel) -> tuple[float, float]:
+    """(t_min, t_max) in N, once per (gains, vehicle) pair (both frozen; keyed by identity)."""
+    hit = _LIMITS.get((id(g), id(veh)))
+    if hit is not None and hit[0] is g and hit[1] is veh:
+        return hit[2]
+    lims = _thrust_limits_uncached(g, veh)
+    if len(_LIMITS) >= 64:
+        _LIMITS.clear()
+    _LIMITS[(id(g), id(veh))] = (g, veh, lims)
+    return lims
+
+
+def _thrust_limits_uncached(g: PidGains, veh: VehicleModel) -> tuple[float, float]:
     t_min = max(veh.min_thrust_n, g.thr_min * veh.max_thrust_n)
     t_max = min(veh.max_thrust_n, g.thr_max * veh.max_thrust_n)
     if not t_max > t_min:
@@ -404,7 +420,7 @@ def _attitude(q: Quat, qd: Quat, yaw_rate_ff: float, k: _Derived, yaw_weight: fl
     qq = 2.0 * ey * kp + yaw_rate_ff * 2.0 * (y * z + w * x)
     r = 2.0 * ez * ky + yaw_rate_ff * (1.0 - 2.0 * (x * x + y * y))
     lx, ly, lz = k.rate_max
-    return (min(max(p, -lx), lx), min(max(qq, -ly), ly), min(max(r, -lz), lz))
+    return (_clamp(p, -lx, lx), _clamp(qq, -ly, ly), _clamp(r, -lz, lz))
 
 
 def _velocity(st: VelocityLoopState, v_sp: Vec3, v: Vec3, a_ff: Vec3, dt: float, g: PidGains,
@@ -446,7 +462,7 @@ def _velocity(st: VelocityLoopState, v_sp: Vec3, v: Vec3, a_ff: Vec3, dt: float,
         s = lim / math.sqrt(n2)
         ix, iy = ix * s, iy * s
     lz = g.z_vel_i_lim_m_s2
-    iz = min(max(iz, -lz), lz)
+    iz = _clamp(iz, -lz, lz)
     new = VelocityLoopState((ix, iy, iz), (vx, vy, vz), (fx, fy, fz))
     return new, (ax, ay, az), thr
 
@@ -480,6 +496,11 @@ def _rate(st: RateLoopState, sp: Vec3, w: Vec3, dt: float, g: PidGains, veh: Veh
     return new, (alx, aly, alz), (tx, ty, tz)
 
 
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """min(max(x, lo), hi) for lo ≤ hi, without the two builtin calls (NaN passes through)."""
+    return lo if x < lo else (hi if x > hi else x)
+
+
 def _rate_integrate(i: float, e: float, ki: float, lim: float, sat: int, dt: float) -> float:
     if (sat > 0 and e > 0.0) or (sat < 0 and e < 0.0):
         return i  # the allocator is already saturated this way: do not wind up
@@ -487,7 +508,7 @@ def _rate_integrate(i: float, e: float, ki: float, lim: float, sat: int, dt: flo
     f = 1.0 - r * r
     if f > 0.0:
         i += f * ki * e * dt
-    return min(max(i, -lim), lim)
+    return _clamp(i, -lim, lim)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -703,17 +724,9 @@ def pid_cascade_step(
     rate_sp = _attitude(q, q_sp, yaw_rate_ff, k, gains.yaw_weight)
     rate_state, alpha, torque = _rate(state.rate, rate_sp, w, dt, gains, vehicle,
                                       state.torque_saturation)
-    out = PidOutput(
-        thrust_n=t,
-        torque_frd_nm=_arr(torque),
-        euler_sp_rad=_arr(_quat_to_euler(q_sp)),
-        q_sp_wxyz=_arr(q_sp),
-        rate_sp_frd_rad_s=_arr(rate_sp),
-        acc_sp_ned_m_s2=_arr(acc_sp),
-        vel_sp_ned_m_s=_arr(v_sp),
-        ang_acc_sp_frd_rad_s2=_arr(alpha),
-        thrust_saturation=sat,
-    )
+    array = np.array
+    out = PidOutput(t, array(torque), array(_quat_to_euler(q_sp)), array(q_sp), array(rate_sp),
+                    array(acc_sp), array(v_sp), array(alpha), sat)
     return PidState(vel_state, rate_state, state.torque_saturation), out
 
 
@@ -747,17 +760,16 @@ class PidController:
              dt_s: float) -> tuple[PidState, ControlOutput]:
         new, out = pid_cascade_step(state, est, ref, dt_s, self.gains, self.vehicle)
         alloc = self.allocator.allocate(out.thrust_n, out.torque_frd_nm)  # type: ignore[attr-defined]
-        ach = alloc.achieved.torque_frd_nm
+        rx, ry, rz = out.torque_frd_nm.tolist()
+        ax, ay, az = np.asarray(alloc.achieved.torque_frd_nm).tolist()
         tol = self.sat_tol_nm
-        sat = tuple(
-            1 if r - a > tol else (-1 if a - r > tol else 0)
-            for r, a in zip(out.torque_frd_nm.tolist(), np.asarray(ach).tolist(), strict=True)
-        )
-        new = replace(new, torque_saturation=sat)
-        return new, ControlOutput(
-            command=ActuatorCommand(alloc.omega_rad_s, alloc.achieved),
-            requested=WrenchCommand(out.thrust_n, out.torque_frd_nm),
-            euler_sp_rad=out.euler_sp_rad,
-            d_p_hat_m_s2=np.zeros(3),
-            d_eta_hat_rad_s2=np.zeros(3),
+        sat = (1 if rx - ax > tol else (-1 if ax - rx > tol else 0),
+               1 if ry - ay > tol else (-1 if ay - ry > tol else 0),
+               1 if rz - az > tol else (-1 if az - rz > tol else 0))
+        return PidState(new.vel, new.rate, sat), ControlOutput(
+            ActuatorCommand(alloc.omega_rad_s, alloc.achieved),
+            WrenchCommand(out.thrust_n, out.torque_frd_nm),
+            out.euler_sp_rad,
+            np.zeros(3),
+            np.zeros(3),
         )

@@ -72,6 +72,7 @@ IX_RATE_BIAS = slice(21, 24)
 _YAW = 8
 
 _TWO_PI = 2.0 * math.pi
+_F64 = np.dtype(np.float64)
 _G = GRAVITY_M_S2
 # Sanity limits: a sample outside them is "absurd" and rejected (not applied, counted).
 _MAX_POS_M = 1.0e5
@@ -254,6 +255,10 @@ class _Filter(ExtendedKalmanFilter):
         self.dt = 0.0
         self.F = np.eye(N_X)
         self._f_flat = self.F.reshape(-1)  # view for the per-step fill
+        self._f_blk = self.F[0:6, 6:18].reshape(2, 3, 12)  # view: [0:3] and [3:6] rows
+        assert np.shares_memory(self._f_blk, self.F)
+        self._f_coef = np.zeros((2, 1, 1))  # [½dt², dt] of _coef_dt (predict_x)
+        self._coef_dt = math.nan
         self._q_dt = -1.0
         self.Q = np.zeros((N_X, N_X))
         self.R = np.diag(
@@ -312,13 +317,14 @@ class _Filter(ExtendedKalmanFilter):
         is held; R(η) at the start would bias a by ½dt |ω| |f|). F is the exact Jacobian of
         this discrete map at the pre-step x (tests compare it with finite differences).
         """
-        x = self.x
         dt = self.dt
         h = 0.5 * dt
         hdt2 = h * dt
-        p0, p1, p2, v0, v1, v2, phi, theta, psi, w0, w1, w2, b0, b1, b2, al0, al1, al2 = (
-            x[:18].tolist()
-        )
+        if dt != self._coef_dt:  # scale of F's a-rows block, for this very dt
+            self._coef_dt = dt
+            self._f_coef[:, 0, 0] = (hdt2, dt)
+        xl = self.x.tolist()
+        p0, p1, p2, v0, v1, v2, phi, theta, psi, w0, w1, w2, b0, b1, b2, al0, al1, al2 = xl[:18]
         f0, f1, f2 = u.tolist()
         wm, wom, dph, dth = _euler_rate_terms(phi, theta, w0 + h * al0, w1 + h * al1, w2 + h * al2)
         rm, ru, jm = _rot_terms(
@@ -326,48 +332,43 @@ class _Filter(ExtendedKalmanFilter):
         )
         a0, a1, a2 = ru[0], ru[1], ru[2] + _G
 
-        xn = x.copy()
-        xn[0] = p0 + v0 * dt + a0 * hdt2
-        xn[1] = p1 + v1 * dt + a1 * hdt2
-        xn[2] = p2 + v2 * dt + a2 * hdt2
-        xn[3] = v0 + a0 * dt
-        xn[4] = v1 + a1 * dt
-        xn[5] = v2 + a2 * dt
-        xn[6] = phi + wom[0] * dt
-        xn[7] = theta + wom[1] * dt
-        xn[8] = _wrap(psi + wom[2] * dt)
-        xn[9] = w0 + al0 * dt
-        xn[10] = w1 + al1 * dt
-        xn[11] = w2 + al2 * dt
-        self.x = xn
+        # Python lists, converted to arrays once: numpy's per-call (and per-item) overhead
+        # dominates at this size.
+        xl[0:12] = (
+            p0 + v0 * dt + a0 * hdt2, p1 + v1 * dt + a1 * hdt2, p2 + v2 * dt + a2 * hdt2,
+            v0 + a0 * dt, v1 + a1 * dt, v2 + a2 * dt,
+            phi + wom[0] * dt, theta + wom[1] * dt, _wrap(psi + wom[2] * dt),
+            w0 + al0 * dt, w1 + al1 * dt, w2 + al2 * dt,
+        )
+        self.x = np.array(xl)
 
+        # The entries of F that change: first the η rows (_F_ETA_IDX order), then
         # ∂a/∂[η, ω, b_a, α] row by row: J_m (I + h D), h J_m W, −R_m, h² J_m W.
         _, wa, wb, _, wc, wd, _, we, wf = wm
         dp0, dp1, dp2 = dph
         dt0, _, dt2 = dth  # ∂(Wω)/∂θ has a zero middle entry
-        rows = []
-        for i in (0, 3, 6):
-            j0, j1, j2 = jm[i], jm[i + 1], jm[i + 2]
-            jw1 = h * (j0 * wa + j1 * wc + j2 * we)
-            jw2 = h * (j0 * wb + j1 * wd + j2 * wf)
-            rows.append((
-                j0 + h * (j0 * dp0 + j1 * dp1 + j2 * dp2), j1 + h * (j0 * dt0 + j2 * dt2), j2,
-                h * j0, jw1, jw2,
-                -rm[i], -rm[i + 1], -rm[i + 2],
-                h * h * j0, h * jw1, h * jw2,
-            ))
-        blk = np.array(rows)
-        F = self.F
-        np.multiply(blk, hdt2, out=F[0:3, 6:18])
-        np.multiply(blk, dt, out=F[3:6, 6:18])
         hdt = h * dt
-        self._f_flat[_F_ETA_IDX] = (
+        vals = [
             1.0 + dt * dp0, dt * dt0,
             dt * dp1, 1.0,
             dt * dp2, dt * dt2,
             dt, dt * wa, dt * wb, 0.0, dt * wc, dt * wd, 0.0, dt * we, dt * wf,
             hdt, hdt * wa, hdt * wb, 0.0, hdt * wc, hdt * wd, 0.0, hdt * we, hdt * wf,
-        )
+        ]
+        for i in (0, 3, 6):
+            j0, j1, j2 = jm[i], jm[i + 1], jm[i + 2]
+            jw1 = h * (j0 * wa + j1 * wc + j2 * we)
+            jw2 = h * (j0 * wb + j1 * wd + j2 * wf)
+            vals += (
+                j0 + h * (j0 * dp0 + j1 * dp1 + j2 * dp2), j1 + h * (j0 * dt0 + j2 * dt2), j2,
+                h * j0, jw1, jw2,
+                -rm[i], -rm[i + 1], -rm[i + 2],
+                h * h * j0, h * jw1, h * jw2,
+            )
+        v = np.array(vals)
+        self._f_flat[_F_ETA_IDX] = v[:24]
+        # F[0:3, 6:18] = blk·½dt², F[3:6, 6:18] = blk·dt in one ufunc call on a view of F
+        np.multiply(v[24:].reshape(3, 12), self._f_coef, out=self._f_blk)
 
     # -- measurement models: each returns the residual z − h(x) and fills its H --------------
     def attitude_residual(self, z: tuple[float, ...], lat: float) -> np.ndarray:
@@ -482,10 +483,13 @@ def _filter_for(config: EkfConfig) -> _Filter:
 
 def _vec3(a: np.ndarray) -> list[float] | None:
     """The three entries as floats, or None for a wrong shape or a non-finite entry."""
-    try:
-        v = np.asarray(a, dtype=float).tolist()
-    except (TypeError, ValueError):
-        return None
+    if type(a) is np.ndarray and a.dtype == _F64:
+        v = a.tolist()  # the usual case: no conversion needed
+    else:
+        try:
+            v = np.asarray(a, dtype=float).tolist()
+        except (TypeError, ValueError):
+            return None
     if not isinstance(v, list) or len(v) != 3 or not isinstance(v[0], float):
         return None
     # One check for all three: a sum is finite iff every term is (overflow needs |x| > 1e307).
@@ -688,7 +692,8 @@ def ekf_step(
         t_filter, x, p, accel, n_att_ok, n_pos_ok, n_att_rej, n_pos_rej, n_imu_rej,
         n_att_gate, n_pos_gate, nis_att, nis_pos,
     )
-    return new_state, state_estimate(new_state)
+    # state_estimate(new_state), inlined: x is read-only here
+    return new_state, StateEstimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
 
 
 def state_estimate(state: EkfState) -> StateEstimate:

@@ -15,7 +15,9 @@ in flight, simulation time in lockstep): the link never reads a clock. It
   :class:`~companion.types.PositionSample`, HIGHRES_IMU → :class:`~companion.types.ImuSample`,
   rejecting (and counting by reason) non-finite, absurd, incomplete and stale samples;
 * tracks the autopilot's HEARTBEAT (:class:`AutopilotStatus`), COMMAND_ACKs addressed to us,
-  STATUSTEXT (logged), and heartbeat loss (none for ``heartbeat_timeout_s``, 3 s).
+  STATUSTEXT (logged), and link loss: nothing at all from the autopilot for
+  ``heartbeat_timeout_s`` (3 s; any message counts, so that a lossy link is not taken for a
+  lost one while its telemetry flows).
 
 **The samples' clock is the autopilot's boot time in s**: ``time_s = time_boot_ms / 1e3``
 (ATTITUDE, LOCAL_POSITION_NED) and ``time_usec / 1e6`` (HIGHRES_IMU, PX4 stamps it with its
@@ -53,7 +55,7 @@ from companion.mavlink.profile import (
 )
 from companion.params import ConfigError
 from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample
-from mavlink_bridge.connection import MavConnection
+from mavlink_bridge.connection import MavConnection, ReceivedMessage
 from mavlink_bridge.params import (
     MAV_PARAM_TYPE_REAL32,
     decode_param_value,
@@ -416,6 +418,7 @@ class CompanionLink:
         self._fresh = False
         self._boot_s: float | None = None
         self._next_hb_s = -math.inf
+        self._heard_s = -math.inf  # last message of any kind from the autopilot
         self._last_time: dict[str, float] = {}  # sample clock per kind (autopilot boot s)
         self._last_arrival: dict[str, float] = {}  # arrival per kind (caller's clock)
 
@@ -445,8 +448,10 @@ class CompanionLink:
         return None if self._params is None else self._params.value(name)
 
     def heartbeat_fresh(self, now_s: float) -> bool:
-        a = self._autopilot
-        return a is not None and now_s - a.time_s <= self.heartbeat_timeout_s
+        """The autopilot is alive: its heartbeat was heard, and it (any message from it) was
+        heard within ``heartbeat_timeout_s`` — a lossy link that drops three 1 Hz heartbeats
+        in a row while 250 Hz telemetry gets through is not a lost link."""
+        return self._autopilot is not None and now_s - self._heard_s <= self.heartbeat_timeout_s
 
     def samples_fresh(self, now_s: float) -> bool:
         """Attitude and position samples both arrived within ``sample_timeout_s``."""
@@ -499,8 +504,11 @@ class CompanionLink:
 
     # -- receiving ---------------------------------------------------------------------------
 
-    def poll(self, now_s: float) -> LinkUpdate:
-        """Receive and decode what arrived, send what is due (heartbeat, retries)."""
+    def poll(self, now_s: float, received: Sequence[ReceivedMessage] | None = None
+             ) -> LinkUpdate:
+        """Receive and decode what arrived, send what is due (heartbeat, retries).
+        ``received``: messages the caller already read from the connection (lockstep, where
+        the loop looks for the autopilot's tick first) instead of reading it here."""
         if self._boot_s is None:
             self._boot_s = now_s
         samples: list[Measurement] = []
@@ -510,11 +518,13 @@ class CompanionLink:
         others: list[Any] = []
         tgt_sys, tgt_comp = self.target
         me = (self.conn.system_id, self.conn.component_id)
-        for rm in self.conn.poll(0.0):
+        for rm in self.conn.poll(0.0) if received is None else received:
             msg = rm.msg
             mid = msg.get_msgId()
             src = (rm.system_id, rm.component_id)
             from_target = src == self.target
+            if from_target:
+                self._heard_s = now_s
             if from_target and mid in (_ID_ATTITUDE, _ID_LOCAL_POSITION_NED, _ID_HIGHRES_IMU):
                 self._take_sample(msg, now_s, samples)
             elif mid == _ID_HEARTBEAT:
@@ -540,8 +550,16 @@ class CompanionLink:
                 self.stats.status_texts += 1
                 self._log(f"STATUSTEXT {src[0]}/{src[1]} [{st.severity}] {st.text}")
             elif mid == _ID_PARAM_VALUE and from_target:
-                value = decode_param_value(msg)
-                if msg.param_type == MAV_PARAM_TYPE_REAL32 and math.isfinite(value):
+                try:
+                    value = decode_param_value(msg)
+                except ValueError:  # a MAV_PARAM_TYPE we cannot read
+                    self.stats.rejected["param: bad type"] += 1
+                    continue
+                if not math.isfinite(value):  # never useful, and it would poison the profile
+                    self.stats.rejected["param: non-finite"] += 1
+                    self._log(f"PARAM_VALUE {param_name(msg.param_id)} = {value} refused")
+                    continue
+                if msg.param_type == MAV_PARAM_TYPE_REAL32:
                     value = shortest_float32(value)  # 0.44999998807907104 → 0.45
                 pvals.append(ParamValue(param_name(msg.param_id), value, msg.param_type))
             else:

@@ -303,3 +303,51 @@ def download_mission(link: CompanionLink, clock: Callable[[], float], *,
         for m in out:
             link.send(m)
     return dl
+
+
+# ------------------------------------------------------------------------------------------
+# Waypoints → the smooth reference
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class MissionPath:
+    """What the companion flies for a downloaded mission: the NED points (m) the path passes,
+    their hold times (s), the item each came from, and whether the mission ends in a landing
+    (NAV_LAND or NAV_RETURN_TO_LAUNCH: the companion hands back to LAND / RTL there)."""
+
+    points_ned_m: tuple[tuple[float, float, float], ...]
+    hold_s: tuple[float, ...]
+    seqs: tuple[int, ...]
+    ends_with: int | None  # NAV_LAND, NAV_RETURN_TO_LAUNCH or None
+
+
+def mission_path(waypoints: Sequence[MissionWaypoint], projection: MapProjection,
+                 here_ned_m: Sequence[float]) -> MissionPath:
+    """The points a downloaded mission passes, in local NED (m).
+
+    NAV_TAKEOFF: the point straight above ``here_ned_m`` at its altitude (the path's start,
+    which the companion climbs to); NAV_WAYPOINT: its position (a NaN altitude keeps the
+    previous one); NAV_LAND and NAV_RETURN_TO_LAUNCH end the path (the companion hands back to
+    LAND there). Raises ValueError for fewer than two points or an unsupported frame."""
+    pts: list[tuple[float, float, float]] = []
+    holds: list[float] = []
+    seqs: list[int] = []
+    ends: int | None = None
+    cur = tuple(float(x) for x in here_ned_m)
+    for wp in waypoints:
+        if wp.command in (NAV_LAND, NAV_RETURN_TO_LAUNCH):
+            ends = wp.command
+            break
+        n, e, d = waypoint_ned(wp, projection)
+        p = (n if math.isfinite(n) else cur[0], e if math.isfinite(e) else cur[1],
+             d if math.isfinite(d) else cur[2])
+        if wp.command == NAV_TAKEOFF:
+            p = (cur[0], cur[1], p[2])  # straight up (the companion's climb to the start)
+        pts.append(p)
+        holds.append(wp.hold_s)
+        seqs.append(wp.seq)
+        cur = p
+    if len(pts) < 2:
+        raise ValueError(f"mission has {len(pts)} flyable point(s); at least 2 are needed")
+    return MissionPath(tuple(pts), tuple(holds), tuple(seqs), ends)

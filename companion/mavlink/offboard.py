@@ -28,7 +28,9 @@ Phases (any of them can end in ABORTED; see "Errors")::
   the horizontal leg with the yaw turn; descend last when the start is lower. Then hold the
   start until within ``accept_radius_m`` and slower than ``accept_speed_m_s`` for ``settle_s``
   (as the in-process runner's pre-roll holds ``p_d(0)``).
-* FLY: ``trajectory.sample(now − t_fly0)`` for ``duration_s`` (None: until stopped).
+  With ``start_at_s``, the settled start is held until that time.
+* FLY: ``trajectory.sample(now − t_fly0)`` for ``duration_s`` (None: until stopped);
+  ``t_fly0`` is ``start_at_s`` when given and met, else the moment the start was settled.
 * HANDBACK: hold the current position and select ``handback`` (HOLD or LAND) until the
   heartbeat shows it → DONE.
 
@@ -235,6 +237,10 @@ class OffboardConfig:
     profile: AutopilotProfile
     trajectory: Trajectory
     duration_s: float | None = None  # FLY this long (None: until stop_requested)
+    # FLY starts at this time of the companion's clock (trajectory t = now − start_at_s), the
+    # start reached and settled by then; None: as soon as settled. A run aligned with a timed
+    # experiment (the plant's disturbance profile) uses it.
+    start_at_s: float | None = None
     handback: Mode = Mode.HOLD  # HOLD or LAND
     arm: bool = True  # arm if the autopilot is not armed (else: hand back)
     prestream_s: float | None = None  # None: the profile's (PX4 1 s)
@@ -270,6 +276,8 @@ class OffboardConfig:
         if self.duration_s is not None and not (math.isfinite(self.duration_s)
                                                 and self.duration_s > 0.0):
             raise ConfigError(f"OffboardConfig.duration_s = {self.duration_s!r}: must be > 0")
+        if self.start_at_s is not None and not math.isfinite(self.start_at_s):
+            raise ConfigError(f"OffboardConfig.start_at_s = {self.start_at_s!r}: must be finite")
         if self.max_attempts < 1:
             raise ConfigError(f"OffboardConfig.max_attempts = {self.max_attempts!r}: must be ≥ 1")
 
@@ -450,8 +458,14 @@ class OffboardMachine:
                     st = replace(st, settled_since_s=NAN)
                 elif st.settled_since_s != st.settled_since_s:
                     st = replace(st, settled_since_s=now_s)
+                at = cfg.start_at_s
                 if ok and now_s - st.settled_since_s >= cfg.settle_s:
-                    st = self._to(st, Phase.FLY, now_s, out, fly_t0_s=now_s)
+                    if at is None or now_s >= at:
+                        late = at is not None and now_s > at + 0.5 * cfg.settle_s
+                        if late:
+                            out.append(Status(SEV_WARNING, f"start {now_s - at:.1f} s late"))
+                        st = self._to(st, Phase.FLY, now_s, out,
+                                      fly_t0_s=now_s if at is None or late else at)
                 elif t > st.plan.duration_s + cfg.goto_timeout_s:
                     st = self._handback(st, inputs, now_s, out, "start not reached",
                                         SEV_WARNING)

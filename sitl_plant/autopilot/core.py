@@ -528,6 +528,7 @@ class AutopilotState:
     ctl_kind: int = CTL_OFF
     rotor_cmd_rad_s: tuple[float, ...] = ()
     thrust_cmd_n: float = 0.0
+    q_sp_wxyz: tuple[float, float, float, float] | None = None  # attitude loop's setpoint
     # -- battery
     battery: BatteryState = BatteryState()
 
@@ -625,6 +626,7 @@ class Telemetry:
     offboard_lost: bool
     geofence_breached: bool
     crashed: bool
+    q_sp_wxyz: np.ndarray | None = None  # (4,) the attitude loop's setpoint (None: rate/off)
 
 
 def _t3(a: np.ndarray) -> Vec3:
@@ -1437,7 +1439,8 @@ class Autopilot:
             assert est is not None
             try:
                 cmd = self._loops(w, est, kind)
-            except ValueError as exc:  # e.g. a non-finite estimate: never command it
+            except (ValueError, ArithmeticError) as exc:  # a non-finite estimate; a division
+                # by zero in a loop (e.g. MPC_XY_VEL_MAX = 0): never command it, never crash
                 w.events.append(StatusText(SEV_CRITICAL, f"control error: {exc}"))
                 w.pid = PidState()
                 cmd = self._idle_cmd if w.armed else self._off_cmd
@@ -1454,6 +1457,7 @@ class Autopilot:
                                   w.req_yaw, w.req_yaw_rate)
             pid, out = pid_cascade_step(pid, est, ref, dt, g, veh)
             thrust, torque = out.thrust_n, out.torque_frd_nm
+            w.q_sp_wxyz = tuple(out.q_sp_wxyz.tolist())
         else:
             q = euler_to_quat(est.euler_rad)
             rates_ff = ZERO3
@@ -1465,6 +1469,7 @@ class Autopilot:
                 q_sp, yaw_rate = w.req_q, 0.0
                 if w.req_rates is not None:
                     rates_ff = w.req_rates
+            w.q_sp_wxyz = None if kind == CTL_RATE else tuple(float(x) for x in q_sp)
             if kind == CTL_RATE:
                 rate_sp = np.array(rates_ff)
             else:
@@ -1661,6 +1666,10 @@ class Autopilot:
         vals = (lat_deg, lon_deg, alt_amsl_m, yaw_rad, ground_speed_m_s)
         if any(math.isinf(v) for v in vals):
             return self._refuse(state, RESULT_DENIED, "Reposition denied: infinite parameter")
+        if not (lat_deg != lat_deg or -90.0 <= lat_deg <= 90.0) \
+                or not (lon_deg != lon_deg or -180.0 <= lon_deg <= 180.0):
+            return self._refuse(state, RESULT_DENIED, f"Reposition denied: latitude {lat_deg:g}"
+                                f" / longitude {lon_deg:g} outside ±90° / ±180°")
         if not state.armed or state.landed or state.estimate is None:
             return self._refuse(state, RESULT_TEMPORARILY_REJECTED,
                                 "Reposition denied: not flying")
@@ -1842,6 +1851,8 @@ class Autopilot:
             climb_rate_m_s=-float(v[2]),
             offboard_lost=state.fs_offboard, geofence_breached=state.fs_fence,
             crashed=state.crashed,
+            q_sp_wxyz=None if state.q_sp_wxyz is None or not state.armed
+            else np.array(state.q_sp_wxyz),
         )
 
 

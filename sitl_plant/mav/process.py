@@ -10,6 +10,7 @@ can, deterministically, with time taken only from the step count.
 from __future__ import annotations
 
 import argparse
+import math
 import select
 import signal
 import struct
@@ -17,9 +18,11 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as M
 
 from companion.params import ConfigError
 from companion.types import ImuSample
@@ -27,7 +30,7 @@ from mavlink_bridge.connection import MavConnection
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
 from sitl_plant.autopilot.geo import GeoPoint
-from sitl_plant.mav import streams
+from sitl_plant.mav import streams, telemetry
 from sitl_plant.mav.server import AutopilotServer, Link
 
 PX4_HOME = (47.397742, 8.545594, 488.0)
@@ -96,18 +99,39 @@ class PlantProcess:
     def __init__(self, scenario_name: str, links: list[LinkSpec], *, home: GeoPoint,
                  system_id: int = 1, log: Callable[[str], None] | None = None,
                  transports: dict[str, Transport] | None = None,
-                 tlog_path: str | None = None) -> None:
+                 tlog_path: str | None = None,
+                 lockstep_peer: tuple[int, int] | None = None,
+                 peer_timeout_s: float = 3.0, peer_start_timeout_s: float = 60.0,
+                 truth_path: Path | None = None,
+                 scenario_start_s: float = 0.0, seed: int | None = None,
+                 tuned_pid: bool = False) -> None:
         """``transports`` (by link name) replaces opening the links' URLs — e.g. in-memory
         transports in tests. ``tlog_path`` records every frame sent and received (tlog
-        format: 8-byte big-endian µs timestamp of simulation time, then the frame)."""
+        format: 8-byte big-endian µs timestamp of simulation time, then the frame).
+
+        ``lockstep_peer`` (sysid, compid): an external controller stepped with the plant (see
+        :meth:`control_step`); ``peer_timeout_s``/``peer_start_timeout_s``: wall time to wait
+        for its answer once it answered before / for its first answer. ``truth_path``: the
+        ground-truth CSV (:mod:`sitl_plant.truthlog`). ``scenario_start_s``: simulation time
+        at which the scenario's disturbances start (their t = 0). ``seed`` overrides the
+        scenario's; ``tuned_pid``: the autopilot's cascade flies with the scenario's
+        ``[controller.pid]`` gains instead of PX4's defaults."""
         from sitl_plant.autopilot.build import build_autopilot
         from sitl_plant.scenario import load_scenario
         from sitl_plant.sim import SimSwitches, Simulation
 
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.scenario = load_scenario(scenario_name)
-        self.sim = Simulation(self.scenario, ground_z_m=0.0, start_pos_ned_m=np.zeros(3))
-        autopilot, state, params, missions = build_autopilot(self.scenario, home, system_id)
+        if not (math.isfinite(scenario_start_s) and scenario_start_s >= 0.0):
+            raise ConfigError(f"scenario start {scenario_start_s!r}: must be ≥ 0 s")
+        for name, v in (("peer timeout", peer_timeout_s),
+                        ("peer start timeout", peer_start_timeout_s)):
+            if not (math.isfinite(v) and v > 0.0):
+                raise ConfigError(f"lockstep {name} {v!r}: must be > 0 s")
+        self.sim = Simulation(self.scenario, ground_z_m=0.0, start_pos_ned_m=np.zeros(3),
+                              scenario_start_s=scenario_start_s, seed=seed)
+        autopilot, state, params, missions = build_autopilot(
+            self.scenario, home, system_id, gains=self.scenario.pid if tuned_pid else None)
         opened: list[Link] = []
         try:
             for spec in links:
@@ -132,23 +156,118 @@ class PlantProcess:
         if self.tlog is not None:
             for link in self.server.links:
                 self.tlog.attach(link.conn)
+        self.peer = lockstep_peer
+        self.peer_timeout_s = float(peer_timeout_s)
+        self.peer_start_timeout_s = float(peer_start_timeout_s)
+        self.peer_engaged = False  # the peer answered and is waited for each step
+        self.peer_stalls = 0  # times the peer did not answer in time
+        self._expected_ns: int | None = None  # ts1 of the TIMESYNC request awaiting an answer
+        self._peer_links: set[str] = set()
+        self.truth = None
+        if truth_path is not None:
+            from companion.flightlog import CsvRows
+            from sitl_plant.truthlog import truth_columns
+            self.truth = CsvRows(truth_path, truth_columns(self.scenario.airframe.n_rotors),
+                                 f"scenario: {self.scenario.name}; scenario start "
+                                 f"{scenario_start_s:g} s")
 
     @property
     def time_s(self) -> float:
         return self.sim.time_s
 
     def control_step(self) -> None:
+        """One control step: [wait for the lockstep peer's answer to the last tick] → poll
+        the links → autopilot step → physics under its command → publish what is due →
+        [tick: TIMESYNC(tc1 = 0, ts1 = t in ns) to the peer].
+
+        With a lockstep peer the answer (TIMESYNC tc1 ≠ 0, ts1 echoed, sent by the peer after
+        its own step's setpoints, so everything it sent for this tick has arrived) is awaited
+        before the next step, with a wall-clock timeout: a peer that stops answering is
+        logged and no longer waited for (the simulation goes on, so the autopilot's
+        offboard-loss failsafe acts in simulation time) until it answers again."""
         t = self.sim.time_s
+        if self.peer is not None:
+            if self._expected_ns is None:
+                # before anything is published: the peer joins at a defined time (it steps
+                # once at t with nothing received; the tick after step 0 repeats t, which it
+                # answers without stepping again)
+                self._expected_ns = round(t * 1e9)
+                self._send_tick()
+            self._await_peer(t)
         self.server.poll_links(t)
         srv = self.server
         srv.state, cmd, events = srv.autopilot.step(srv.state, self.pending, t)
         for m in self.pending:
             if isinstance(m, ImuSample):
                 srv.imu = m
+        if self.truth is not None:
+            from sitl_plant.truthlog import truth_row
+            self.truth.write(truth_row(t, self.sim, srv.state.q_sp_wxyz))
         self.pending = self.sim.advance(cmd, self.every)
         srv.publish(t, events)
+        if self.peer is not None:
+            self._expected_ns = round(t * 1e9)
+            self._send_tick()
         if self.tlog is not None:
             self.tlog.flush()
+
+    def _send_tick(self) -> None:
+        assert self._expected_ns is not None
+        msg = M.MAVLink_timesync_message(0, self._expected_ns)
+        for link in self.server.links:
+            if not self._peer_links or link.name in self._peer_links:
+                link.conn.send(msg)
+
+    def _answered(self) -> bool:
+        srv = self.server
+        ok = False
+        for sysid, compid, ts1, name in srv.timesync_replies:
+            if (sysid, compid) == self.peer and ts1 == self._expected_ns:
+                ok = True
+                self._peer_links.add(name)
+        srv.timesync_replies.clear()
+        return ok
+
+    def _await_peer(self, t: float) -> None:
+        if self._answered():
+            self.peer_engaged = True
+            return
+        first = not self.peer_engaged and self.peer_stalls == 0
+        if not self.peer_engaged and not first:
+            return  # stalled before: not waited for until it answers again
+        wall0 = time.monotonic()
+        deadline = wall0 + (self.peer_start_timeout_s if first else self.peer_timeout_s)
+        # A tick or its answer lost on the way (a lossy link) is healed by sending the tick
+        # again: the peer answers a repeated tick without stepping twice.
+        period = 0.1 if first else 0.02
+        resend = wall0 + period
+        beat = wall0
+        while True:
+            fds = self.filenos()
+            now = time.monotonic()
+            wait = min(deadline, resend) - now
+            if fds and wait > 0:
+                select.select(fds, [], [], wait)
+            self.server.poll_links(t)
+            if self._answered():
+                self.peer_engaged = True
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            if now >= resend:  # lost, or (first) the peer was not listening yet
+                self._send_tick()
+                resend = now + period
+                if first and now >= beat:  # time stands still: heartbeats on the wall
+                    beat = now + 1.0  # clock, so that ground stations and MAVSDK find us
+                    hb = telemetry.build(streams.HEARTBEAT, self.server.snapshot())
+                    for link in self.server.links:
+                        link.conn.send(hb)
+        self.peer_engaged = False
+        self.peer_stalls += 1
+        sysid, compid = self.peer  # type: ignore[misc]
+        self.log(f"sitl-plant: lockstep peer {sysid}/{compid} did not answer within "
+                 f"{deadline - wall0:g} s at t = {t:.3f} s: going on without it")
 
     def filenos(self) -> list[int]:
         out: list[int] = []
@@ -161,6 +280,8 @@ class PlantProcess:
             link.conn.transport.close()
         if self.tlog is not None:
             self.tlog.close()
+        if self.truth is not None:
+            self.truth.close()
 
     def run(self, *, speed: float, lockstep: bool, duration_s: float | None,
             stop: Callable[[], bool]) -> None:
@@ -212,13 +333,40 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many sim s")
     p.add_argument("--tlog", default=None, metavar="PATH", help="record all frames (.tlog)")
+    p.add_argument("--lockstep-peer", type=_peer, default=None, metavar="SYSID:COMPID",
+                   help="with --lockstep: also wait each control step for this controller's "
+                        "TIMESYNC answer (e.g. 1:191, the companion)")
+    p.add_argument("--peer-timeout", type=float, default=3.0, metavar="S",
+                   help="wall time to wait for the lockstep peer once it answered (default 3)")
+    p.add_argument("--truth", type=Path, default=None, metavar="CSV",
+                   help="write the ground truth, one row per control step")
+    p.add_argument("--scenario-start", type=float, default=0.0, metavar="S",
+                   help="simulation time at which the scenario's disturbances start")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--tuned-pid", action="store_true",
+                   help="the autopilot's PID cascade uses the scenario's [controller.pid] "
+                        "gains (default: PX4's defaults)")
     return p
+
+
+def _peer(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError("--lockstep-peer must be SYSID:COMPID, e.g. 1:191"
+                                         ) from None
+    if not (1 <= a <= 255 and 1 <= b <= 255):
+        raise argparse.ArgumentTypeError("--lockstep-peer ids must be in [1, 255]")
+    return a, b
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not (0.01 <= args.speed <= 1000.0):
         print("sitl-plant: --speed must be in [0.01, 1000]", file=sys.stderr)
+        return 2
+    if args.seed is not None and not 0 <= args.seed < 2**31:
+        print("sitl-plant: --seed must be in [0, 2^31)", file=sys.stderr)
         return 2
     if not 1 <= args.sysid <= 250:
         print("sitl-plant: --sysid must be in [1, 250]", file=sys.stderr)
@@ -227,8 +375,13 @@ def main(argv: list[str] | None = None) -> int:
              for i, url in enumerate(args.gcs or [DEFAULT_LINKS[0].url])]
     links += [LinkSpec("api", args.api, "onboard"), LinkSpec("onboard", args.onboard, "onboard")]
     try:
+        if args.lockstep_peer is not None and not args.lockstep:
+            raise ConfigError("--lockstep-peer needs --lockstep")
         proc = PlantProcess(args.scenario, links, home=args.home, system_id=args.sysid,
-                            tlog_path=args.tlog)
+                            tlog_path=args.tlog, lockstep_peer=args.lockstep_peer,
+                            peer_timeout_s=args.peer_timeout, truth_path=args.truth,
+                            scenario_start_s=args.scenario_start, seed=args.seed,
+                            tuned_pid=args.tuned_pid)
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
@@ -240,7 +393,9 @@ def main(argv: list[str] | None = None) -> int:
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     proc.log(f"sitl-plant: {proc.scenario.name}, links: "
              + ", ".join(f"{s.name}={s.url}" for s in links)
-             + (", lockstep" if args.lockstep else f", speed {args.speed:g}"))
+             + (", lockstep" if args.lockstep else f", speed {args.speed:g}")
+             + (f" with peer {args.lockstep_peer[0]}:{args.lockstep_peer[1]}"
+                if args.lockstep_peer else ""))
     try:
         proc.run(speed=args.speed, lockstep=args.lockstep, duration_s=args.duration,
                  stop=lambda: stopping["flag"])

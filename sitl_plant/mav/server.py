@@ -73,6 +73,10 @@ class AutopilotServer:
         self._last_mission_current: tuple[int, int, int] | None = None
         self.imu: ImuSample | None = None  # latest raw IMU sample, for HIGHRES_IMU
         self.on_params: Callable[[Any], None] | None = None  # plant-side parameter groups
+        self._unsupported_logged: set[int] = set()  # command ids answered UNSUPPORTED
+        # TIMESYNC answers received (sysid, compid, ts1 ns, link name), for the lockstep peer
+        # logic of the process; it clears the list.
+        self.timesync_replies: list[tuple[int, int, int, str]] = []
 
     def snapshot(self) -> telemetry.Snapshot:
         return telemetry.Snapshot(self.autopilot.telemetry(self.state), self.imu)
@@ -129,6 +133,9 @@ class AutopilotServer:
                     link.conn.send_to(m, rm.peer)
                 if reason and result != ACCEPTED:
                     self.statustext(M.MAV_SEVERITY_WARNING, reason[:50])
+                elif result == UNSUPPORTED and msg.command not in self._unsupported_logged:
+                    self._unsupported_logged.add(msg.command)  # once per id: floods stay quiet
+                    self._log(f"{link.name}: command {msg.command} unsupported")
             return
         if mtype == "PING":
             if msg.target_system == 0:  # a request: answer it, addressed to the sender
@@ -139,12 +146,15 @@ class AutopilotServer:
             if msg.tc1 == 0:
                 link.conn.send_to(M.MAVLink_timesync_message(round(now_s * 1e9), msg.ts1),
                                   rm.peer)
+            else:  # an answer to ours: the lockstep handshake (sitl_plant.mav.process)
+                self.timesync_replies.append((rm.system_id, rm.component_id, int(msg.ts1),
+                                              link.name))
             return
         if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET",
                      "SET_ACTUATOR_CONTROL_TARGET"):
             if self._ours(msg):
                 try:
-                    target = _offboard_target(msg, self.autopilot.telemetry(self.state))
+                    target = _offboard_target(msg, lambda: self.autopilot.telemetry(self.state))
                     if target is not None:
                         self.state = self.autopilot.set_offboard(self.state, target, t_s=now_s)
                 except ValueError as exc:
@@ -213,7 +223,7 @@ class AutopilotServer:
             return r.result, "", []
         if c == M.MAV_CMD_NAV_TAKEOFF:
             z = msg.z if is_int else msg.param7  # AMSL altitude; NaN = MIS_TAKEOFF_ALT
-            r = self._apply(ap.takeoff(st, nan if _nan(z) else float(z), t_s=now_s))
+            r = self._apply(ap.takeoff(st, float(z), t_s=now_s))  # ±Inf: the core denies it
             return r.result, "", []
         if c == M.MAV_CMD_NAV_LAND:
             r = self._apply(ap.land(st, t_s=now_s))
@@ -309,8 +319,10 @@ class AutopilotServer:
                 link.conn.send(m)
 
 
-def _offboard_target(msg: Any, tel: Any) -> Any | None:
-    """Decode an offboard setpoint message into the core's target type (type_mask rules)."""
+def _offboard_target(msg: Any, telemetry: Callable[[], Any]) -> Any | None:
+    """Decode an offboard setpoint message into the core's target type (type_mask rules).
+    ``telemetry()`` is called only for body-frame setpoints (it costs ~0.1 ms: a setpoint
+    flood must not make the loop late)."""
     mtype = msg.get_type()
     if mtype == "SET_POSITION_TARGET_LOCAL_NED":
         tm = msg.type_mask
@@ -325,6 +337,7 @@ def _offboard_target(msg: Any, tel: Any) -> Any | None:
         yaw = None if tm & (1 << 10) else float(msg.yaw)
         yaw_rate = None if tm & (1 << 11) else float(msg.yaw_rate)
         if msg.coordinate_frame in body:  # as PX4: body axes rotated by the heading only
+            tel = telemetry()
             psi = float(tel.euler_rad[2])
             c, s = math.cos(psi), math.sin(psi)
             rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -122,6 +122,17 @@ def _attitude(t: Any) -> Any:
                                              float(w[0]), float(w[1]), float(w[2]))
 
 
+def _attitude_target(t: Any) -> Any | None:
+    """ATTITUDE_TARGET: the attitude loop's setpoint and thrust (none while it is not
+    running, e.g. disarmed or in rate control)."""
+    q = t.q_sp_wxyz
+    if q is None:
+        return None
+    thr = min(max(t.throttle, 0.0), 1.0)
+    return mavlink2.MAVLink_attitude_target_message(
+        _ms(t), 0b111, [float(x) for x in q], 0.0, 0.0, 0.0, float(thr))
+
+
 def _attitude_quaternion(t: Any) -> Any:
     q, w = t.q_wxyz, t.omega_frd_rad_s
     return mavlink2.MAVLink_attitude_quaternion_message(
@@ -234,6 +245,7 @@ def _actuator_output(t: Any) -> Any:
 _BUILDERS = {
     ids.SYS_STATUS: _sys_status, ids.ATTITUDE: _attitude,
     ids.ATTITUDE_QUATERNION: _attitude_quaternion, ids.LOCAL_POSITION_NED: _local_position,
+    ids.ATTITUDE_TARGET: _attitude_target,
     ids.GLOBAL_POSITION_INT: _global_position, ids.GPS_RAW_INT: _gps_raw,
     ids.HIGHRES_IMU: _highres_imu, ids.EXTENDED_SYS_STATE: _extended_sys_state,
     ids.HOME_POSITION: home_position, ids.BATTERY_STATUS: _battery, ids.VFR_HUD: _vfr_hud,

@@ -1,0 +1,104 @@
+"""The companion's flight log: one CSV row per control step, written and flushed as it goes.
+
+A companion killed at any moment leaves a file that ``numpy.loadtxt(path, delimiter=",",
+skiprows=1)`` reads up to its last row (each row is flushed: at 250 Hz that costs a few µs).
+Columns carry their units; time is the autopilot's clock (s), the one the samples carry, so
+that the log joins the plant's truth log on ``t_s``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from companion.types import StateEstimate, TrajectoryPoint
+
+_AX = ("n", "e", "d")
+_BODY = ("x", "y", "z")
+
+COLUMNS: tuple[str, ...] = (
+    "t_s", "phase", "t_traj_s",
+    *(f"ref_pos_{a}_m" for a in _AX), *(f"ref_vel_{a}_m_s" for a in _AX), "ref_yaw_rad",
+    *(f"est_pos_{a}_m" for a in _AX), *(f"est_vel_{a}_m_s" for a in _AX),
+    "est_roll_rad", "est_pitch_rad", "est_yaw_rad",
+    "roll_sp_rad", "pitch_sp_rad", "yaw_sp_rad",
+    "thrust_req_n", *(f"tau_req_{a}_nm" for a in _BODY),
+    *(f"dp_hat_{a}_m_s2" for a in _AX), *(f"deta_hat_{a}_rad_s2" for a in _BODY),
+)
+_NAN3 = (float("nan"),) * 3
+
+
+class CsvRows:
+    """Append-only CSV of float rows (``comment`` lines first, then the header), each row
+    written in one call and flushed, so that a reader sees whole rows only."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...], comment: str = "") -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.columns = columns
+        self._fh: IO[str] | None = open(path, "w", encoding="ascii")  # noqa: SIM115
+        for line in comment.splitlines():
+            self._fh.write(f"# {line}\n")
+        self._fh.write(",".join(columns) + "\n")
+        self._fh.flush()
+        self.rows = 0
+
+    def write(self, values: tuple[float, ...] | list[float]) -> None:
+        if self._fh is None:
+            return
+        if len(values) != len(self.columns):
+            raise ValueError(f"{self.path}: {len(values)} values for {len(self.columns)} columns")
+        self._fh.write(",".join(f"{float(v):.9g}" for v in values) + "\n")
+        self._fh.flush()
+        self.rows += 1
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def read_csv_rows(path: Path, columns: tuple[str, ...] | None = None
+                  ) -> tuple[list[str], tuple[str, ...], np.ndarray]:
+    """(comment lines, column names, rows) of a :class:`CsvRows` file, complete or cut short;
+    ``columns`` given: the header must match it."""
+    comments: list[str] = []
+    with open(path, encoding="ascii") as fh:
+        line = fh.readline()
+        while line.startswith("#"):
+            comments.append(line[1:].strip())
+            line = fh.readline()
+        header = tuple(line.strip().split(","))
+        if columns is not None and header != columns:
+            raise ValueError(f"{path}: unexpected columns")
+        data = np.loadtxt(fh, delimiter=",", ndmin=2)
+    return comments, header, data.reshape(-1, len(header))
+
+
+class FlightLog(CsvRows):
+    """The companion's log: :data:`COLUMNS` (``phase`` is the index in ``phases``)."""
+
+    def __init__(self, path: Path, phases: tuple[str, ...]) -> None:
+        super().__init__(path, COLUMNS, "phases: " + ",".join(phases))
+
+    def step(self, t_s: float, phase: int, t_traj_s: float | None, ref: TrajectoryPoint,
+             est: StateEstimate, euler_sp_rad: np.ndarray | None, thrust_n: float,
+             torque_nm: np.ndarray | None, d_p_hat: np.ndarray | None,
+             d_eta_hat: np.ndarray | None) -> None:
+        self.write((t_s, phase, float("nan") if t_traj_s is None else t_traj_s,
+                    *ref.pos_ned_m, *ref.vel_ned_m_s, ref.yaw_rad,
+                    *est.pos_ned_m, *est.vel_ned_m_s, *est.euler_rad,
+                    *(_NAN3 if euler_sp_rad is None else euler_sp_rad), thrust_n,
+                    *(_NAN3 if torque_nm is None else torque_nm),
+                    *(_NAN3 if d_p_hat is None else d_p_hat),
+                    *(_NAN3 if d_eta_hat is None else d_eta_hat)))
+
+
+def read_flight_log(path: Path) -> tuple[tuple[str, ...], np.ndarray]:
+    """(phase names, rows × :data:`COLUMNS`) of a companion flight log."""
+    comments, _, data = read_csv_rows(path, COLUMNS)
+    phases = next((tuple(c.removeprefix("phases: ").split(",")) for c in comments
+                   if c.startswith("phases: ")), ())
+    return phases, data

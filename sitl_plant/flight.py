@@ -1,0 +1,276 @@
+"""``sitl-flight`` over MAVLink: plant, bridge and companion as separate processes.
+
+For each controller, in a run folder ``OUT/<controller>/``::
+
+    sitl-plant  --scenario S --lockstep --lockstep-peer 1:191 --scenario-start T0 ...
+        ⇅ udp (the plant's onboard link)
+    mavlink-bridge --autopilot udpin://… --endpoint companion=udpin://… [--endpoint gcs=…]
+        ⇅ udp
+    companion --trajectory S.toml --gains S.toml --start-at T0 --duration D --lockstep ...
+
+``ndob`` is the companion's NDOB cascade (``--mode motors``: the eight rotor commands, with the
+scenario's gains; or ``attitude``: SET_ATTITUDE_TARGET into the autopilot's attitude loop,
+with the companion's default gains); ``pid`` is the
+autopilot's own PX4-style cascade (with the scenario's tuned gains) flying the same trajectory
+from the companion's offboard position/velocity/acceleration setpoints.
+
+The vehicle starts on the ground at the local origin, takes off in OFFBOARD, climbs to the
+trajectory's start and holds it; at simulation time ``T0`` (:data:`SCENARIO_START_S`) the
+trajectory and the scenario's disturbances start together, so that trajectory time is the
+scenario's time, as in the in-process run. The plant logs the ground truth, the companion its
+reference and estimate, both on the autopilot's clock; they are joined on time into the run
+log of the in-process runner (same columns, same metrics, same plots), with ``t_s`` the
+trajectory time.
+
+Lockstep (default): the plant waits each control step for the companion's TIMESYNC answer
+(deterministic for a seed). ``realtime``: everything on the wall clock, and the bridge also
+serves a ground station on 14550 (QGroundControl, MAVProxy) to watch. Every process started
+is stopped on success, error or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from companion.flightlog import read_csv_rows, read_flight_log
+from sitl_plant.logs import RunLog, run_columns
+from sitl_plant.metrics import RunMetrics, compute_metrics
+from sitl_plant.scenario import Scenario
+from sitl_plant.truthlog import truth_columns
+
+SCENARIO_START_S = 25.0  # take-off, climb to the start (≤ 10 m) and settle fit in this
+GCS_URL = "udpout://127.0.0.1:14550"
+MODES = ("motors", "attitude")
+
+
+class FlightError(RuntimeError):
+    """A MAVLink run did not produce a flight (a process failed or timed out)."""
+
+
+@dataclass(frozen=True)
+class MavlinkRun:
+    controller: str
+    mode: str  # what the companion sent: motors | attitude | position
+    log: RunLog
+    metrics: RunMetrics
+    folder: Path
+    exit_codes: dict[str, int | None]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """n distinct loopback UDP ports that were free a moment ago (bound at once, released)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _script(name: str) -> list[str]:
+    """The console script ``name`` of this installation (next to this Python)."""
+    exe = Path(sys.executable).with_name(name)
+    if exe.exists():
+        return [str(exe)]
+    module = {"sitl-plant": "sitl_plant.mav.process", "mavlink-bridge": "mavlink_bridge.cli",
+              "companion": "companion.process"}[name]
+    return [sys.executable, "-m", module]
+
+
+class _Processes:
+    """Processes started for one run; :meth:`stop_all` ends every one (SIGINT, then kill)."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._files: list = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        out = open(self.folder / f"{name}.log", "w", encoding="utf-8")  # noqa: SIM115
+        self._files.append(out)
+        out.write(" ".join(argv) + "\n")
+        out.flush()
+        p = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, start_new_session=True)
+        self.procs[name] = p
+        return p
+
+    def check_alive(self, *names: str) -> None:
+        for n in names:
+            p = self.procs[n]
+            if p.poll() is not None:
+                tail = (self.folder / f"{n}.log").read_text(encoding="utf-8")[-800:]
+                raise FlightError(f"{n} exited with {p.returncode}:\n{tail}")
+
+    def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + timeout_s
+        codes: dict[str, int | None] = {}
+        for name, p in self.procs.items():
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait()
+            codes[name] = p.returncode
+        for f in self._files:
+            f.close()
+        return codes
+
+
+def companion_mode(controller: str, mode: str) -> str:
+    """What the companion sends for ``controller``: NDOB in ``mode``; PID → position."""
+    return "position" if controller == "pid" else mode
+
+
+def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str = "motors",
+                seed: int | None = None, realtime: bool = False,
+                scenario_start_s: float = SCENARIO_START_S, timeout_s: float | None = None,
+                gcs_url: str | None = None, bridge_loss: float = 0.0) -> MavlinkRun:
+    """Fly ``scenario`` with ``controller`` through the three processes; the run folder
+    ``folder`` gets every process's log, the .tlog, the truth and companion CSVs.
+    ``bridge_loss``: probability that the bridge drops a packet it forwards (each way,
+    seeded), for degraded-link runs."""
+    if controller not in ("ndob", "pid"):
+        raise ValueError(f"controller {controller!r}: ndob or pid")
+    if mode not in MODES:
+        raise ValueError(f"mode {mode!r}: one of {', '.join(MODES)}")
+    folder.mkdir(parents=True, exist_ok=True)
+    duration = scenario.run.duration_s
+    wall0 = time.perf_counter()
+    p_onboard, p_comp, p_gcs, p_api = free_udp_ports(4)
+    source = scenario.source
+    cmode = companion_mode(controller, mode)
+    plant = [*_script("sitl-plant"), "--scenario", source,
+             "--onboard", f"udpout://127.0.0.1:{p_onboard}",
+             "--gcs", f"udpout://127.0.0.1:{p_gcs}", "--api", f"udpout://127.0.0.1:{p_api}",
+             "--tlog", str(folder / "flight.tlog"), "--truth", str(folder / "truth.csv"),
+             "--scenario-start", f"{scenario_start_s:g}", "--tuned-pid",
+             "--duration", f"{scenario_start_s + duration + 5.0:g}"]
+    if seed is not None:
+        plant += ["--seed", str(seed)]
+    if not realtime:
+        plant += ["--lockstep", "--lockstep-peer", "1:191"]
+    bridge = [*_script("mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onboard}",
+              "--endpoint", f"companion=udpin://127.0.0.1:{p_comp}",
+              "--stats-file", str(folder / "bridge_stats.json")]
+    if bridge_loss > 0.0:
+        bridge += ["--loss", f"{bridge_loss:g}", "--seed", "1"]
+    if realtime or gcs_url:
+        bridge += ["--endpoint", f"gcs={gcs_url or GCS_URL}"]
+    comp = [*_script("companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
+            "--mode", cmode, "--controller", "ndob" if controller == "ndob" else "pid",
+            "--trajectory", source,
+            "--start-at", f"{scenario_start_s:g}", "--duration", f"{duration:g}",
+            "--log", str(folder / "companion.csv")]
+    if cmode == "motors":
+        # The scenario's NDOB gains are tuned with the NDOB's own attitude loop; on the
+        # autopilot's slower attitude loop (attitude mode) that position loop oscillates, so
+        # attitude mode keeps the companion's default gains (docs/companion.md).
+        comp += ["--gains", source]
+    if not realtime:
+        comp.append("--lockstep")
+    procs = _Processes(folder)
+    if timeout_s is None:
+        # lockstep runs faster than real time; real time takes what it takes, plus margin
+        timeout_s = 600.0 if not realtime else scenario_start_s + duration + 60.0
+    try:
+        procs.start("plant", plant)
+        procs.start("bridge", bridge)
+        time.sleep(0.2)
+        procs.check_alive("plant", "bridge")
+        c = procs.start("companion", comp)
+        deadline = time.monotonic() + timeout_s
+        while c.poll() is None:
+            if time.monotonic() > deadline:
+                raise FlightError(f"companion did not finish within {timeout_s:g} s wall")
+            procs.check_alive("plant", "bridge")
+            time.sleep(0.05)
+    finally:
+        codes = procs.stop_all()
+    if codes.get("companion") != 0:
+        tail = (folder / "companion.log").read_text(encoding="utf-8")[-800:]
+        raise FlightError(f"companion exited with {codes.get('companion')}:\n{tail}")
+    log = join_logs(scenario, folder / "truth.csv", folder / "companion.csv",
+                    folder / f"{controller}.csv")
+    metrics = compute_metrics(log, scenario.metrics, controller, time.perf_counter() - wall0)
+    return MavlinkRun(controller, cmode, log, metrics, folder, codes)
+
+
+def join_logs(scenario: Scenario, truth_csv: Path, companion_csv: Path,
+              out_csv: Path | None = None) -> RunLog:
+    """The FLY part of a MAVLink run as an in-process run log (:func:`run_columns`), ``t_s``
+    = trajectory time: the plant's truth and the companion's rows joined on the control tick.
+    """
+    af = scenario.airframe
+    _, tcols, truth = read_csv_rows(truth_csv, truth_columns(af.n_rotors))
+    phases, comp = read_flight_log(companion_csv)
+    fly = phases.index("fly")
+    comp = comp[comp[:, 1] == fly]
+    if comp.shape[0] == 0:
+        raise FlightError(f"{companion_csv}: the companion never flew the trajectory")
+    dt = scenario.control_dt_s
+    ti = {int(k): i for i, k in enumerate(np.round(truth[:, 0] / dt))}
+    rows = [(i, ti.get(int(k))) for i, k in enumerate(np.round(comp[:, 0] / dt))]
+    rows = [(i, j) for i, j in rows if j is not None]
+    tc = {c: k for k, c in enumerate(tcols)}
+    from companion.flightlog import COLUMNS as CC
+
+    cc = {c: k for k, c in enumerate(CC)}
+    cols = run_columns(af.n_rotors)
+    log = RunLog(cols, len(rows), out_csv)
+    for i, j in rows:
+        tr, cr = truth[j], comp[i]
+        pos = tr[[tc["pos_n_m"], tc["pos_e_m"], tc["pos_d_m"]]]
+        ref = cr[[cc["ref_pos_n_m"], cc["ref_pos_e_m"], cc["ref_pos_d_m"]]]
+        euler = tr[[tc["roll_rad"], tc["pitch_rad"], tc["yaw_rad"]]]
+        sp = cr[[cc["roll_sp_rad"], cc["pitch_sp_rad"], cc["yaw_sp_rad"]]]
+        if not np.all(np.isfinite(sp)):  # position setpoints: the autopilot's attitude loop's
+            sp = tr[[tc["ap_roll_sp_rad"], tc["ap_pitch_sp_rad"], tc["ap_yaw_sp_rad"]]]
+        d_att = (euler - sp + math.pi) % (2 * math.pi) - math.pi
+        att_err = float(np.sqrt(np.sum(d_att ** 2))) if np.all(np.isfinite(sp)) else math.nan
+
+        def t_(name: str, tr=tr) -> float:
+            return float(tr[tc[name]])
+
+        def c_(name: str, cr=cr) -> float:
+            return float(cr[cc[name]])
+
+        row = [c_("t_traj_s"), *pos, *(t_(f"vel_{a}_m_s") for a in "ned"), *euler,
+               t_("p_rad_s"), t_("q_rad_s"), t_("r_rad_s"),
+               *ref, *(c_(f"ref_vel_{a}_m_s") for a in "ned"), *sp,
+               *(c_(f"est_pos_{a}_m") for a in "ned"), *(c_(f"est_vel_{a}_m_s") for a in "ned"),
+               c_("est_roll_rad"), c_("est_pitch_rad"), c_("est_yaw_rad"),
+               c_("thrust_req_n"), *(c_(f"tau_req_{a}_nm") for a in "xyz"),
+               t_("thrust_n"), *(t_(f"tau_{a}_nm") for a in "xyz"),
+               *(t_(f"rotor{k}_rad_s") for k in range(af.n_rotors)),
+               *(t_(f"dp_true_{a}_m_s2") for a in "ned"),
+               *(c_(f"dp_hat_{a}_m_s2") for a in "ned"),
+               *(t_(f"deta_true_{a}_rad_s2") for a in "xyz"),
+               *(c_(f"deta_hat_{a}_rad_s2") for a in "xyz"),
+               *(t_(f"wind_{a}_m_s") for a in "ned"),
+               float(np.linalg.norm(pos - ref)), att_err]
+        assert len(row) == len(cols), (len(row), len(cols))
+        log.append(np.array(row, dtype=float))
+    log.close()
+    return log

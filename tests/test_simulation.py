@@ -1,0 +1,78 @@
+"""The Simulation's fast path (flat state, lazy state/output/ext, disturbance values) flies
+exactly what the plain object API flies."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sitl_plant.physics import PlantOutput, RigidBodyState
+from sitl_plant.runner import build_controller, truth_estimate
+from sitl_plant.scenario import load_scenario
+from sitl_plant.sensors import SensorSuite
+from sitl_plant.sim import Simulation
+
+
+def _vec(s: RigidBodyState) -> bytes:
+    return np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.q_wxyz, s.omega_frd_rad_s,
+                           s.rotor_omega_rad_s]).tobytes()
+
+
+@pytest.mark.parametrize("ground", [False, True])
+def test_simulation_matches_plant_step_and_sensor_poll_bit_for_bit(ground):
+    sc = load_scenario("paper")
+    kw = {"ground_z_m": -4.9} if ground else {}  # the helix starts at z = -5: it will land
+    sim = Simulation(sc, preroll_steps=40, **kw)
+    ctrl = build_controller("pid", sc)
+    st = ctrl.init(truth_estimate(0.0, sim.state))
+    # The reference: the same plant, disturbance model and sensor seeds, objects every step.
+    plant = sim.plant
+    dist = sc.disturbance(seed=sim.seed)
+    sensors = SensorSuite(sc.sensors, seed=np.random.SeedSequence([sim.seed, 1]))
+    s_ref = sim.state
+    landed = False
+    for k in range(600):
+        if k % sc.control_every == 0:
+            st, out = ctrl.step(st, truth_estimate(sim.time_s, sim.state),
+                                sc.trajectory.sample(max(sim.time_s, 0.0)), sc.control_dt_s)
+            cmd = out.command
+            if ground and k > 100:  # idle the rotors: it falls onto the ground
+                cmd = dataclasses.replace(cmd, rotor_omega_rad_s=np.full(8, 200.0))
+        t = sim.time_s
+        ext = dist.sample(t) if t >= 0.0 else sim.ext
+        s_ref, o_ref = plant.step(s_ref, cmd, ext, sim.dt_s)
+        released_ref = sensors.poll(t + sim.dt_s, s_ref, o_ref)
+        released = sim.step(cmd)
+        assert _vec(sim.state) == _vec(s_ref), k
+        for f in dataclasses.fields(PlantOutput):
+            assert np.array_equal(getattr(sim.output, f.name), getattr(o_ref, f.name)), f.name
+        assert sim.ext.values() == ext.values()
+        assert len(released) == len(released_ref)
+        for a, b in zip(released, released_ref, strict=True):
+            assert type(a) is type(b) and a.time_s == b.time_s
+            for f in dataclasses.fields(a):
+                assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
+        landed = landed or bool(o_ref.on_ground)
+    assert landed == ground
+
+
+def test_paper_profile_sample_values_equal_sample():
+    sc = load_scenario("paper")
+    d = sc.disturbance(seed=3)
+    for t in np.linspace(0.0, 25.0, 997):
+        assert d.sample_values(float(t)) == d.sample(float(t)).values()
+
+
+def test_advance_validates_the_command_once_and_changes_nothing_on_error():
+    sc = load_scenario("paper")
+    sim = Simulation(sc)
+    cmd = sim.plant.hover_command()
+    bad = dataclasses.replace(cmd, rotor_omega_rad_s=np.full(8, np.nan))
+    before = _vec(sim.state)
+    with pytest.raises(ValueError, match="non-finite"):
+        sim.advance(bad, 4)
+    assert _vec(sim.state) == before and sim.step_index == 0
+    sim.advance(cmd, 4)
+    assert sim.step_index == 4
