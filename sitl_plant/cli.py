@@ -123,7 +123,14 @@ def _report(args: argparse.Namespace, scenario: Any, results: dict[str, Any], ou
 
 def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out: Path,
                   seed: int) -> int:
+    import signal
+
     from sitl_plant.flight import FlightError, fly_mavlink
+
+    def _terminate(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM as Ctrl-C: the processes started get stopped
+
+    signal.signal(signal.SIGTERM, _terminate)
 
     results = {}
     for name in names:
@@ -136,6 +143,10 @@ def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out
         except FlightError as exc:
             print(f"sitl-flight: {name}: {exc}", file=sys.stderr)
             return 1
+        except KeyboardInterrupt:  # its processes were stopped on the way out
+            print(f"sitl-flight: interrupted during {name}; every process stopped",
+                  file=sys.stderr)
+            return 130
     write_json_atomic(out / "metrics.json", {
         "scenario": scenario.name,
         "transport": "mavlink",

@@ -101,6 +101,7 @@ def test_mavsdk_mission_flown_by_the_companion_within_10_cm(tmp_path):
     pos = during[:, [c["pos_n_m"], c["pos_e_m"], c["pos_d_m"]]]
     # the wind blew while the mission was flown (the jet's valve is open 5–15 s into it)
     assert np.abs(during[:, c["wind_e_m_s"]]).max() > 2.0
-    for wp in WAYPOINTS_NED:
-        closest = float(np.min(np.linalg.norm(pos - np.array(wp), axis=1)))
-        assert closest < 0.1, (wp, closest)
+    closest = [float(np.min(np.linalg.norm(pos - np.array(wp), axis=1))) for wp in WAYPOINTS_NED]
+    print("\nclosest approach to each waypoint (m):", " ".join(f"{c:.3f}" for c in closest))
+    for wp, c in zip(WAYPOINTS_NED, closest, strict=True):
+        assert c < 0.1, (wp, c)

@@ -178,3 +178,85 @@ def test_companion_cli_refuses_bad_arguments(bad):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
     assert res.stderr.strip()
+
+
+def _running_with(text: str) -> list[str]:
+    res = subprocess.run(["pgrep", "-af", text], capture_output=True, text=True)
+    return [line for line in res.stdout.splitlines() if "pgrep" not in line]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_sitl_flight_stops_every_process_it_started_when_interrupted(tmp_path, sig):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([str(BIN / "sitl-flight"), "--scenario", str(short_scenario(tmp_path)),
+                             "--controller", "ndob", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        log = out / "ndob" / "companion.log"
+        deadline = time.monotonic() + 120
+        while not (log.exists() and "goto start" in log.read_text()):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        children = [x for x in _running_with(str(out)) if int(x.split()[0]) != proc.pid]
+        assert len(children) == 3, children  # plant, bridge, companion
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, err
+        assert "every process stopped" in err
+        assert _running_with(str(out)) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for line in _running_with(str(out)):
+            os.kill(int(line.split()[0]), signal.SIGKILL)
+
+
+def test_realtime_run_serves_a_ground_station(tmp_path):
+    """--realtime: on the wall clock, with the bridge sending to a ground-station port; the
+    GCS hears the autopilot and the companion, and reads a companion gain through the bridge."""
+    from sitl_plant.flight import fly_mavlink
+
+    (gcs_port,) = free_udp_ports(1)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255,
+                                     source_component=190)
+    heard: dict[tuple[int, int], int] = {}
+    texts: list[str] = []
+    values: dict[str, float] = {}
+    import threading
+
+    done = threading.Event()
+
+    def listen() -> None:
+        asked_s = -1.0
+        while not done.is_set():
+            m = gcs.recv_match(blocking=True, timeout=0.2)
+            if m is None:
+                continue
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            heard[src] = heard.get(src, 0) + 1
+            if m.get_type() == "STATUSTEXT":
+                texts.append(m.text)
+            elif m.get_type() == "PARAM_VALUE" and src == (1, 191):
+                values[m.param_id] = m.param_value
+            now = time.monotonic()
+            if "NDOB_K1" not in values and (1, 191) in heard and now - asked_s > 1.0:
+                gcs.mav.param_request_read_send(1, 191, b"NDOB_K1", -1)  # as QGC: retried
+                asked_s = now
+
+    t = threading.Thread(target=listen, daemon=True)
+    t.start()
+    sc = load_scenario(short_scenario(tmp_path, duration_s=2.5))
+    t0 = time.monotonic()
+    try:
+        run = fly_mavlink(sc, "ndob", tmp_path / "rt", realtime=True, scenario_start_s=18.0,
+                          gcs_url=f"udpout://127.0.0.1:{gcs_port}")
+    finally:
+        done.set()
+        t.join(2)
+        gcs.close()
+    wall = time.monotonic() - t0
+    assert wall >= 18.0 + 2.5  # real time, not lockstep
+    assert heard.get((1, 1), 0) > 100 and heard.get((1, 191), 0) >= 10
+    assert any("Offboard: fly" in x for x in texts)
+    assert values.get("NDOB_K1") == pytest.approx(sc.ndob.k1, rel=1e-6)
+    assert run.metrics.max_pos_error_m < 0.2  # real time on a shared machine: late steps

@@ -43,9 +43,10 @@ def main() -> None:
       "below comes from that run. Metric definitions: `sitl_plant/metrics.py` (printed under "
       "each `sitl-flight` table): errors against ground truth; steady-state window "
       "[2 s, 20 s] minus [5 s, 6 s); step peak over [5, 7] s; recovery = time after 5 s until "
-      "e_p stays within max(0.05 m, 1.1 × pre-step max). The main command "
-      "`sitl-flight --inproc --scenario paper --controller ndob,pid --out runs/paper` "
-      "prints the first table.\n\n")
+      "e_p stays within max(0.05 m, 1.1 × pre-step max). "
+      "`sitl-flight --inproc --scenario paper --controller ndob,pid` prints the first table "
+      "(in process); README's main command flies the same scenario over MAVLink, with plant, "
+      "bridge and companion as processes (figures in docs/companion.md).\n\n")
     results = {}
     for name in ("paper", "paper_literal", "cleaning"):
         sc = load_scenario(name)
