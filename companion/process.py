@@ -80,8 +80,16 @@ from companion.params import ConfigError
 from companion.trajectory import Helix, Trajectory
 from companion.types import AttitudeSample, ImuSample, PositionSample, StateEstimate
 from companion.waypoints import MinSnapTrajectory
+from mavlink_bridge.cli import (
+    Security,
+    add_security_arguments,
+    describe_security,
+    security_counters,
+    security_from_args,
+)
 from mavlink_bridge.connection import ReceivedMessage
 from mavlink_bridge.params import ParamServer, ParamTable
+from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 
 MODES = ("motors", "attitude", "position")
@@ -152,19 +160,24 @@ class CompanionConfig:
 class Companion:
     """One companion on one transport (module docstring). ``clock`` stamps received messages
     (default monotonic; the simulation clock in lockstep); ``log`` gets one-line strings;
-    ``log_path``: the flight log CSV (:mod:`companion.flightlog`), written as it goes."""
+    ``log_path``: the flight log CSV (:mod:`companion.flightlog`), written as it goes;
+    ``signing`` / ``allow_sources``: MAVLink 2 signing and the command allow-list of the link
+    (:mod:`mavlink_bridge.signing`)."""
 
     def __init__(self, transport: Transport, config: CompanionConfig = CompanionConfig(), *,
                  clock: Callable[[], float] | None = None,
                  log: Callable[[str], None] | None = None,
-                 log_path: Path | None = None) -> None:
+                 log_path: Path | None = None,
+                 signing: SigningConfig | None = None,
+                 allow_sources: SourceAllowList | None = None) -> None:
         self.config = config
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
         self._lockstep = False
         conn_clock = clock if clock is not None else None
         self.link = CompanionLink(
-            companion_connection(transport, clock=conn_clock or self._clock), log=self._log)
+            companion_connection(transport, clock=conn_clock or self._clock, signing=signing,
+                                 allow_sources=allow_sources, log=self._log), log=self._log)
         self._wall_clock = clock is None
         self.airframe = load_airframe(config.airframe)
         self.vehicle = vehicle_model(self.airframe)
@@ -600,19 +613,23 @@ class Companion:
             now_w = wall()
             if ticks:
                 t = ticks[-1] * 1e-9
-                if last_tick is None or t > last_tick:
-                    if last_tick is None:
-                        # what came before the first tick (the plant waiting for us, its
-                        # clock not started: its heartbeats meanwhile) is heard or not
-                        # depending on start-up timing, so it is not heard at all
+                conn.hold()  # the step's setpoints and the answer go out as one datagram
+                try:
+                    if last_tick is None or t > last_tick:
+                        if last_tick is None:
+                            # what came before the first tick (the plant waiting for us, its
+                            # clock not started: its heartbeats meanwhile) is heard or not
+                            # depending on start-up timing, so it is not heard at all
+                            buf = []
+                        self._tick_s = max(t, self._tick_s)
+                        self.step(self._tick_s, buf)
                         buf = []
-                    self._tick_s = max(t, self._tick_s)
-                    self.step(self._tick_s, buf)
-                    buf = []
-                    last_tick = t
-                for ts1 in dict.fromkeys(ticks):
-                    conn.send(M.MAVLink_timesync_message(max(1, round(self._tick_s * 1e9)),
-                                                         ts1))
+                        last_tick = t
+                    for ts1 in dict.fromkeys(ticks):
+                        conn.send(M.MAVLink_timesync_message(
+                            max(1, round(self._tick_s * 1e9)), ts1))
+                finally:
+                    conn.flush()
                 last_wall = now_w
             elif last_tick is not None and now_w - last_wall > stall_s:
                 now = last_tick + (now_w - last_wall)
@@ -663,7 +680,23 @@ def _parser() -> argparse.ArgumentParser:
                    help="step on the plant's TIMESYNC ticks (sitl-plant --lockstep-peer)")
     p.add_argument("--log", type=Path, default=None, metavar="CSV",
                    help="flight log, one row per control step, written as it goes")
+    p.add_argument("--reconnect", action="store_true",
+                   help="after an abort because the autopilot was lost, wait for it again "
+                        "and fly again (a fresh start: OFFBOARD, arm, climb, fly), until "
+                        "stopped; the n-th session after the first logs to CSV.n")
+    add_security_arguments(p, "the autopilot link")
     return p
+
+
+#: abort reasons after which ``--reconnect`` starts again: the autopilot went away
+RECONNECT_REASONS = frozenset({"heartbeat lost", "no estimate after 30 s"})
+
+
+def _session_log(path: Path | None, session: int) -> Path | None:
+    """The flight log of the ``session``-th session (0: ``path`` itself, n: ``path.n``)."""
+    if path is None or session == 0:
+        return path
+    return path.with_name(f"{path.name}.{session}")
 
 
 def config_from_args(args: argparse.Namespace) -> CompanionConfig:
@@ -691,10 +724,15 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
                            handback=Mode.HOLD if args.handback == "hold" else Mode.LAND, **kw)
 
 
+def _reason(comp: Companion) -> str:
+    return comp.state.reason if comp.state is not None else (comp.fatal or "not connected")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         cfg = config_from_args(args)
+        sec: Security = security_from_args(args)
         transport = open_transport(args.connect)
     except (ConfigError, TransportError, ValueError) as exc:
         print(f"companion: {exc}", file=sys.stderr)
@@ -706,21 +744,41 @@ def main(argv: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     comp: Companion | None = None
+    session = 0
     try:
-        comp = Companion(transport, cfg, log_path=args.log)
-        comp._log(f"companion: {args.connect}, mode {cfg.mode}, controller {cfg.controller}, "
-                  f"trajectory {args.trajectory}" + (", lockstep" if args.lockstep else ""))
-        if args.lockstep:
-            phase = comp.run_lockstep(stop=lambda: flag["stop"])
-        else:
-            phase = comp.run(stop=lambda: flag["stop"])
+        while True:
+            # --reconnect: a fresh Companion per session on the same transport (a restarted
+            # autopilot is a new flight: streams, parameters, OFFBOARD and arming again)
+            comp = Companion(transport, cfg, log_path=_session_log(args.log, session),
+                             signing=sec.signing, allow_sources=sec.allow_sources)
+            comp._log(f"companion: {args.connect}, mode {cfg.mode}, controller "
+                      f"{cfg.controller}, trajectory {args.trajectory}"
+                      + (", lockstep" if args.lockstep else "")
+                      + f"; {describe_security(sec)}"
+                      + (f"; session {session}" if args.reconnect else ""))
+            if args.lockstep:
+                phase = comp.run_lockstep(stop=lambda: flag["stop"])
+            else:
+                phase = comp.run(stop=lambda: flag["stop"])
+            comp.close()
+            if not (args.reconnect and not flag["stop"] and phase is Phase.ABORTED
+                    and _reason(comp) in RECONNECT_REASONS):
+                break
+            comp._log(f"companion: {phase.value} ({_reason(comp)}): --reconnect, waiting "
+                      "for the autopilot again")
+            if sec.signing is not None or sec.allow_sources is not None:
+                comp._log(security_counters("companion", comp.link.conn.stats))
+            session += 1
     finally:
         if comp is not None:
             comp.close()
         transport.close()
         for s, h in old.items():
             signal.signal(s, h)
-    reason = comp.state.reason if comp.state is not None else (comp.fatal or "not connected")
+    assert comp is not None
+    if sec.signing is not None or sec.allow_sources is not None:
+        comp._log(security_counters("companion", comp.link.conn.stats))
+    reason = _reason(comp)
     comp._log(f"companion: {phase.value}" + (f" ({reason})" if reason else ""))
     if phase is Phase.DONE or (flag["stop"] and (comp.machine is None or reason == "stopped")):
         return 0

@@ -24,12 +24,16 @@ import sys
 import time
 from dataclasses import dataclass
 from types import ModuleType
+from typing import Any
 
 from companion.params import ConfigError
+from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import LinkImpairment, Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
 
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,31}$")
+_KEY_ENV = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,127}$")
+_HEX_KEY = re.compile(r"^(0[xX])?[0-9A-Fa-f]{64}$")
 AUTOPILOT = "autopilot"
 _DIALECTS = ("common", "all", "ardupilotmega", "development")
 
@@ -110,6 +114,86 @@ def link_specs(args: argparse.Namespace) -> list[LinkSpec]:
     ]
 
 
+# -- security options, shared by sitl-plant, companion and mavlink-bridge --------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Security:
+    """What the security options ask for: ``signing`` (None: frames neither signed nor
+    checked) and ``allow_sources`` (None: commands from any system id)."""
+
+    signing: SigningConfig | None = None
+    allow_sources: SourceAllowList | None = None
+
+
+def add_security_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """``--signing-key-file`` / ``--signing-key-env`` (never the key itself on the command
+    line, where ``ps`` and the shell history show it), ``--require-signing``,
+    ``--allow-sysid``. ``what``: the links they apply to, for the help."""
+    g = p.add_argument_group("security", f"MAVLink 2 signing and a command allow-list ({what})")
+    keys = g.add_mutually_exclusive_group()
+    keys.add_argument("--signing-key-file", metavar="PATH", default=None,
+                      help="sign every frame sent with the 32-byte key in PATH (32 raw bytes "
+                           "or 64 hex digits) and reject frames with a wrong signature")
+    keys.add_argument("--signing-key-env", metavar="NAME", default=None,
+                      help="the same, key (64 hex digits) from the environment variable NAME")
+    g.add_argument("--require-signing", action="store_true",
+                   help="also reject unsigned frames and replays (needs a key)")
+    g.add_argument("--allow-sysid", metavar="ID,ID", default=None,
+                   help="accept commands (COMMAND_*, SET_*, PARAM_SET, mission writes, …) only "
+                        "from these system ids, e.g. 1,255; telemetry from anyone still passes")
+
+
+def security_from_args(args: argparse.Namespace, *, link_id: int = 0) -> Security:
+    """The :class:`Security` of parsed arguments (:func:`add_security_arguments`); ConfigError
+    naming the option on a bad key, variable name or id list."""
+    signing: SigningConfig | None = None
+    name = args.signing_key_env
+    if name is not None and (not _KEY_ENV.match(name) or _HEX_KEY.match(name)):
+        # never echoed: it may be the key itself
+        raise ConfigError("--signing-key-env: expects the name of an environment variable "
+                          "(letters, digits, _) holding the key, not a key")
+    if args.signing_key_file is not None:
+        signing = SigningConfig.from_file(args.signing_key_file, link_id=link_id,
+                                          require=args.require_signing)
+    elif args.signing_key_env is not None:
+        signing = SigningConfig.from_env(args.signing_key_env, link_id=link_id,
+                                         require=args.require_signing)
+    elif args.require_signing:
+        raise ConfigError("--require-signing needs --signing-key-file or --signing-key-env")
+    allow = (SourceAllowList.parse(args.allow_sysid, "--allow-sysid")
+             if args.allow_sysid is not None else None)
+    return Security(signing, allow)
+
+
+def describe_security(sec: Security) -> str:
+    """One phrase for the start-up log line (never the key)."""
+    parts = []
+    if sec.signing is not None:
+        parts.append(("signing required" if sec.signing.require else "signing")
+                     + f" ({sec.signing.source})")
+    if sec.allow_sources is not None:
+        parts.append("commands from system(s) "
+                     + ",".join(str(i) for i in sorted(sec.allow_sources.system_ids)))
+    return ", ".join(parts) if parts else "no signing, commands from anyone"
+
+
+def security_counters(name: str, stats: Any) -> str:
+    """The rejection counters of one connection's ``stats`` (ConnectionStats) as a log line:
+    ``NAME: signing: 120 signed in, rejected 3 (unsigned 2, bad signature 1, replayed 0);
+    allow-list dropped 4 (system 42: 4)``."""
+    sg = stats.signing
+    out = (f"{name}: signing: {sg.signed_in} signed in, {sg.unsigned_in} unsigned accepted, "
+           f"rejected {sg.rejected} (unsigned {sg.unsigned}, bad signature "
+           f"{sg.bad_signature}, replayed {sg.replayed})")
+    filtered = stats.filtered
+    n = sum(filtered.values())
+    out += f"; allow-list dropped {n}"
+    if n:
+        out += " (" + ", ".join(f"system {k}: {v}" for k, v in sorted(filtered.items())) + ")"
+    return out
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mavlink-bridge", description=__doc__.splitlines()[0],
@@ -139,6 +223,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="pymavlink v2.0 dialect used to check frames (default common)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S s (default: run until SIGINT/SIGTERM)")
+    add_security_arguments(p, "checked on every link's input; frames are forwarded with "
+                              "their signatures untouched")
     return p
 
 
@@ -180,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.duration is not None and args.duration <= 0:
             raise ConfigError(f"--duration {args.duration:g} must be > 0")
         dialect = _dialect(args.dialect)
+        sec = security_from_args(args)
     except ConfigError as exc:
         _log(f"mavlink-bridge: {exc}")
         return 2
@@ -197,9 +284,14 @@ def main(argv: list[str] | None = None) -> int:
                 transport = ImpairedTransport(transport, spec.impairment,
                                               seed=link_seed(args.seed, spec.name), clock=clock)
                 transports[-1] = transport
+            # With a key, input is verified (a bad or, if required, missing signature or a
+            # replay: dropped, not forwarded); what passes is forwarded as received, its
+            # signature untouched (the bridge never re-signs: it sends nothing of its own).
             conns.append((spec.name, MavConnection(transport, system_id=0, component_id=0,
                                                    dialect=dialect, clock=clock,
-                                                   accept_unknown=True)))
+                                                   accept_unknown=True, signing=sec.signing,
+                                                   allow_sources=sec.allow_sources,
+                                                   log=_log)))
         router = Router(conns, dedup_window_s=args.dedup_window_ms * 1e-3,
                         unknown_target=args.unknown_target, clock=clock,
                         urls={s.name: s.url for s in specs})
@@ -228,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     _log("mavlink-bridge: " + ", ".join(
         f"{s.name}={s.url}" + _bound(t) + ("" if s.impairment == LinkImpairment() else
                                            " (impaired)")
-        for s, t in zip(specs, transports, strict=True)))
+        for s, t in zip(specs, transports, strict=True)) + "; " + describe_security(sec))
     end = clock() + args.duration if args.duration is not None else float("inf")
     interval = args.stats_interval if args.stats_interval > 0 else float("inf")
     next_report = clock() + interval
@@ -243,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
             router.step(min(0.1, end - now, max(next_report - now, 0.0)))
         _report(True)
     finally:
+        if sec.signing is not None or sec.allow_sources is not None:
+            for name, conn in conns:
+                _log(security_counters(f"mavlink-bridge: {name}", conn.stats))
         router.close()
         for s, h in old.items():
             signal.signal(s, h)

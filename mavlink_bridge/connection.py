@@ -45,6 +45,8 @@ ids not on the list are dropped before delivery and counted in ``stats.filtered`
 
 from __future__ import annotations
 
+import atexit
+import os
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -251,6 +253,51 @@ def _frame_len(buf: bytearray, i: int, n: int) -> int | None:
     return _HEADER_V1 + buf[i + 1] + _CRC_LEN
 
 
+TIMING_ENV = "NDOB_TIMING_DIR"
+
+
+class TimingLog:
+    """Off-by-default measurement aid (benchmarks/realtime_loop.py): CSV rows of
+    CLOCK_MONOTONIC wall times, comparable across processes of one machine. Made by
+    :func:`timing_log` only when the environment variable ``NDOB_TIMING_DIR`` names a folder."""
+
+    def __init__(self, path: str) -> None:
+        self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 - closed at exit
+        atexit.register(self._fh.close)
+
+    def row(self, *values: object) -> None:
+        self._fh.write(",".join(map(str, values)) + "\n")
+
+
+def timing_log(name: str) -> TimingLog | None:
+    """``$NDOB_TIMING_DIR/<name>_timing.csv`` if that variable is set, else None."""
+    folder = os.environ.get(TIMING_ENV)
+    return TimingLog(os.path.join(folder, f"{name}_timing.csv")) if folder else None
+
+
+BATCH_BYTES = 1400  # a UDP payload that no Ethernet path fragments (1500-byte MTU)
+
+
+def write_batches(transport: Transport, frames: list[tuple[Peer | None, bytes]]) -> None:
+    """Write ``frames`` ((peer or None = every peer, frame) in order) to ``transport``,
+    consecutive frames for one destination joined into writes of at most BATCH_BYTES."""
+    k, n = 0, len(frames)
+    while k < n:
+        peer, data = frames[k]
+        k += 1
+        if k < n and frames[k][0] == peer and len(data) + len(frames[k][1]) <= BATCH_BYTES:
+            parts, size = [data], len(data)
+            while k < n and frames[k][0] == peer and size + len(frames[k][1]) <= BATCH_BYTES:
+                parts.append(frames[k][1])
+                size += len(frames[k][1])
+                k += 1
+            data = b"".join(parts)
+        if peer is None:
+            transport.send(data)
+        else:
+            transport.send_to(data, peer)
+
+
 class MavConnection:
     """MAVLink messages over a transport: encode and send, receive and decode.
 
@@ -301,6 +348,8 @@ class MavConnection:
         self._rejects: Counter[tuple[str, int]] = Counter()  # (reason, sysid): for the log
         self._sign_streams: dict[tuple[int, int, int], int] = {}  # last timestamp per stream
         self._rx = self._mav  # decoder: pymavlink's own signing checks unless we make them
+        self._held: list[tuple[Peer | None, bytes]] | None = None  # frames between hold/flush
+        self._hold_depth = 0
         if signing is not None:
             self._rx = dialect.MAVLink(None)  # no key: it only skips the signature block
             sg = self._mav.signing
@@ -339,14 +388,41 @@ class MavConnection:
     def send(self, msg: MavMessage, *, force_mavlink1: bool = False) -> bytes:
         """Encode ``msg`` and write it to every peer of the transport; return the frame."""
         data = self.encode(msg, force_mavlink1=force_mavlink1)
-        self.transport.send(data)
+        if self._held is None:
+            self.transport.send(data)
+        else:
+            self._held.append((None, data))
         return data
 
     def send_to(self, msg: MavMessage, peer: Peer, *, force_mavlink1: bool = False) -> bytes:
         """Encode ``msg`` and write it to one peer; return the frame."""
         data = self.encode(msg, force_mavlink1=force_mavlink1)
-        self.transport.send_to(data, peer)
+        if self._held is None:
+            self.transport.send_to(data, peer)
+        else:
+            self._held.append((peer, data))
         return data
+
+    def hold(self) -> None:
+        """Collect what is sent from now on until the matching :meth:`flush` (frames are
+        encoded, and their sequence numbers taken, at once). Calls nest: only the outermost
+        flush writes."""
+        if self._held is None:
+            self._held = []
+        self._hold_depth += 1
+
+    def flush(self) -> None:
+        """End a :meth:`hold`; the outermost one writes the frames collected, in order.
+        Consecutive frames for the same destination go out as one write: one datagram of
+        several frames (at most :data:`BATCH_BYTES`), as PX4 packs its UDP telemetry — on
+        loopback each send wakes the receiver, the largest cost of a lockstep chain."""
+        if self._hold_depth > 1:
+            self._hold_depth -= 1
+            return
+        self._hold_depth = 0
+        held, self._held = self._held, None
+        if held:
+            write_batches(self.transport, held)
 
     # -- receiving -----------------------------------------------------------------------
     def poll(self, timeout_s: float = 0.0) -> list[ReceivedMessage]:

@@ -57,7 +57,7 @@ import numpy as np
 
 from companion.fileio import write_text_atomic
 from companion.params import ConfigError
-from mavlink_bridge.connection import MavConnection, ReceivedMessage
+from mavlink_bridge.connection import MavConnection, ReceivedMessage, write_batches
 from mavlink_bridge.transport import (
     Clock,
     InjectedFaults,
@@ -405,6 +405,13 @@ class Router:
             if isinstance(link.transport, ImpairedTransport)
         ]
         self._targets = self._target_table(self.links)
+        # links whose frames of one step may share a datagram (an impaired link drops,
+        # delays and duplicates frame by frame, so it gets them one by one)
+        self._batchable = [
+            not (isinstance(link.transport, ImpairedTransport) and not link.transport._passthrough)
+            for link in self.links
+        ]
+        self._batch: list[list[tuple[Peer | None, bytes]]] | None = None  # during step()
         self.messages_in = 0
         self.forwarded = 0
         self.duplicates = 0
@@ -488,7 +495,11 @@ class Router:
         for i, out in enumerate(self.links):
             if i in sources:
                 continue
-            out.transport.send(raw)
+            batch = self._batch
+            if batch is not None and self._batchable[i]:
+                batch[i].append((None, raw))
+            else:
+                out.transport.send(raw)
             c = out.counters
             c.messages_out += 1
             c.bytes_out += len(raw)
@@ -498,9 +509,13 @@ class Router:
 
     def _send_to(self, i: int, raw: bytes, peers: Iterable[Peer]) -> None:
         out = self.links[i]
-        transport = out.transport
-        for peer in peers:
-            transport.send_to(raw, peer)
+        batch = self._batch
+        if batch is not None and self._batchable[i]:
+            batch[i].extend((peer, raw) for peer in peers)
+        else:
+            transport = out.transport
+            for peer in peers:
+                transport.send_to(raw, peer)
         c = out.counters
         c.messages_out += 1
         c.bytes_out += len(raw)
@@ -572,10 +587,19 @@ class Router:
         elif wait > 0.0:
             self._sleep(wait)  # memory links only: nothing to select on
         n = 0
-        for i in sorted(ready):
-            for rx in self.links[i].connection.poll(0.0):
-                self.route(i, rx)
-                n += 1
+        # what one step routes to a link goes out together (write_batches: one datagram of
+        # several frames per destination rather than a send system call per frame)
+        self._batch = batch = [[] for _ in self.links]
+        try:
+            for i in sorted(ready):
+                for rx in self.links[i].connection.poll(0.0):
+                    self.route(i, rx)
+                    n += 1
+        finally:
+            self._batch = None
+            for i, frames in enumerate(batch):
+                if frames:
+                    write_batches(self.links[i].transport, frames)
         self.release_due()
         return n
 

@@ -38,6 +38,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    mc = p.add_argument_group("Monte Carlo (with --inproc; sitl_plant/montecarlo.py)")
+    mc.add_argument("--monte-carlo", type=int, default=None, metavar="N",
+                    help="fly N seeds (--seed .. --seed+N-1) with each controller; writes "
+                         "montecarlo.json/.csv and a histogram to --out")
+    mc.add_argument("--dist-scale", default="1", metavar="X|LO:HI",
+                    help="disturbance amplitude scale: fixed X, or drawn per seed from LO:HI")
+    mc.add_argument("--executor", default="local", help="where runs go: local | dask")
+    mc.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default: os.cpu_count())")
+    mc.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="dask scheduler address (default: start a LocalCluster)")
     return p
 
 
@@ -47,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         print("sitl-flight: --realtime and --mode are for MAVLink runs (without --inproc)",
               file=sys.stderr)
         return 2
+    if args.monte_carlo is not None:
+        from sitl_plant.montecarlo import cli_main
+
+        return cli_main(args)
     # Imports here keep `--help` fast and free of numpy/scipy start-up.
     from sitl_plant.runner import CONTROLLERS, run_inproc
     from sitl_plant.scenario import load_scenario

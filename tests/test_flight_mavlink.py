@@ -108,6 +108,7 @@ def test_lockstep_across_processes_is_deterministic(tmp_path):
     assert a.metrics.max_pos_error_m == b.metrics.max_pos_error_m
 
 
+@pytest.mark.slow  # real processes for ~45 s; pytest -m slow
 def test_attitude_mode_through_a_lossy_bridge(tmp_path):
     """NDOB position loop in the companion, the autopilot's attitude loop inside; 10 % of the
     packets lost each way in the bridge (the lockstep answers get through by retries of the

@@ -47,6 +47,7 @@ The pitch ±90° singularity of W(η) is not handled (a multirotor never gets th
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -463,17 +464,23 @@ class _Filter(ExtendedKalmanFilter):
         return True, nis
 
 
-_FILTERS: dict[int, tuple[EkfConfig, _Filter]] = {}
+# One scratch filter per config and thread: ekf_step stays pure for its callers, and runs in
+# threads of one process (a Dask worker) must not share the filterpy object's buffers.
+_LOCAL = threading.local()
 
 
 def _filter_for(config: EkfConfig) -> _Filter:
-    """The scratch filter for ``config``, built once (keyed by identity: hashing is slow)."""
-    entry = _FILTERS.get(id(config))
+    """The scratch filter for ``config``, built once per thread (keyed by identity: hashing
+    is slow)."""
+    filters: dict[int, tuple[EkfConfig, _Filter]] | None = getattr(_LOCAL, "filters", None)
+    if filters is None:
+        filters = _LOCAL.filters = {}
+    entry = filters.get(id(config))
     if entry is None or entry[0] is not config:
-        if len(_FILTERS) >= 32:
-            _FILTERS.clear()
+        if len(filters) >= 32:
+            filters.clear()
         entry = (config, _Filter(config))
-        _FILTERS[id(config)] = entry
+        filters[id(config)] = entry
     return entry[1]
 
 

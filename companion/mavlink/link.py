@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import enum
 import math
+import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -55,7 +56,7 @@ from companion.mavlink.profile import (
 )
 from companion.params import ConfigError
 from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample
-from mavlink_bridge.connection import MavConnection, ReceivedMessage
+from mavlink_bridge.connection import MavConnection, ReceivedMessage, timing_log
 from mavlink_bridge.params import (
     MAV_PARAM_TYPE_REAL32,
     decode_param_value,
@@ -80,11 +81,17 @@ _REBOOT_JUMP_S = 1.0  # a sample this much older than the last one: the autopilo
 
 def companion_connection(transport: Transport, *, system_id: int = 1,
                          component_id: int = COMPANION_COMPONENT_ID,
-                         clock: Callable[[], float] | None = None) -> MavConnection:
+                         clock: Callable[[], float] | None = None,
+                         signing: Any = None, allow_sources: Any = None,
+                         log: Callable[[str], None] | None = None) -> MavConnection:
     """A MavConnection with the companion's identity: the vehicle's system id (1) and
-    MAV_COMP_ID_ONBOARD_COMPUTER (191). ``clock`` stamps received messages (default monotonic)."""
+    MAV_COMP_ID_ONBOARD_COMPUTER (191). ``clock`` stamps received messages (default monotonic).
+    ``signing`` (a :class:`mavlink_bridge.signing.SigningConfig`), ``allow_sources`` (a
+    :class:`~mavlink_bridge.signing.SourceAllowList`) and ``log`` (their rejections) are passed
+    to the MavConnection unchanged; None = off."""
     kwargs: dict[str, Any] = {} if clock is None else {"clock": clock}
-    return MavConnection(transport, system_id=system_id, component_id=component_id, **kwargs)
+    return MavConnection(transport, system_id=system_id, component_id=component_id,
+                         signing=signing, allow_sources=allow_sources, log=log, **kwargs)
 
 
 # ------------------------------------------------------------------------------------------
@@ -421,6 +428,12 @@ class CompanionLink:
         self._heard_s = -math.inf  # last message of any kind from the autopilot
         self._last_time: dict[str, float] = {}  # sample clock per kind (autopilot boot s)
         self._last_arrival: dict[str, float] = {}  # arrival per kind (caller's clock)
+        # benchmarks/realtime_loop.py only (NDOB_TIMING_DIR set): one row per setpoint sent
+        # (newest ATTITUDE time_boot_ms, frame seq, monotonic wall time sent, cycle s: from
+        # the poll that began the step to the setpoint sent)
+        self._timing = timing_log("companion")
+        self._cycle_t0 = 0.0
+        self._att_ms = -1
 
     # -- state -----------------------------------------------------------------------------
 
@@ -482,7 +495,13 @@ class CompanionLink:
 
     def send_setpoint(self, msg: Any) -> None:
         """Send a setpoint message built by an :class:`AutopilotProfile` (counted)."""
-        self.conn.send(msg)
+        if self._timing is None:
+            self.conn.send(msg)
+        else:
+            seq = self.conn.mav.seq
+            self.conn.send(msg)
+            now = time.monotonic()
+            self._timing.row(self._att_ms, seq, now, now - self._cycle_t0)
         self.stats.setpoints_out += 1
 
     def send(self, msg: Any) -> None:
@@ -509,6 +528,8 @@ class CompanionLink:
         """Receive and decode what arrived, send what is due (heartbeat, retries).
         ``received``: messages the caller already read from the connection (lockstep, where
         the loop looks for the autopilot's tick first) instead of reading it here."""
+        if self._timing is not None:
+            self._cycle_t0 = time.monotonic()
         if self._boot_s is None:
             self._boot_s = now_s
         samples: list[Measurement] = []
@@ -610,5 +631,7 @@ class CompanionLink:
                 return
         self._last_time[kind] = sample.time_s
         self._last_arrival[kind] = now_s
+        if kind == "attitude":
+            self._att_ms = msg.time_boot_ms
         self.stats.samples[kind] += 1
         out.append(sample)

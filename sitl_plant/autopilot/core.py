@@ -573,6 +573,20 @@ def _generate_copiers() -> tuple[Any, Any]:
 _copy_in, _freeze = _generate_copiers()
 
 
+def _generate_offboard_setter() -> Any:
+    """``replace(st, ob_target=…, ob_prev_s=…, ob_last_s=…)`` as straight-line code: the
+    generic replace of 60 fields costs ~20 µs per setpoint, this ~3 µs."""
+    changed = ("ob_target", "ob_prev_s", "ob_last_s")
+    src = ("def _set_ob(st, ob_target, ob_prev_s, ob_last_s):\n    return AutopilotState("
+           + ", ".join(n if n in changed else f"st.{n}" for n in _FIELDS) + ")\n")
+    ns: dict[str, Any] = {"AutopilotState": AutopilotState}
+    exec(compile(src, "<autopilot-state-set-ob>", "exec"), ns)  # noqa: S102 - fixed source
+    return ns["_set_ob"]
+
+
+_set_ob = _generate_offboard_setter()
+
+
 @dataclass(frozen=True, slots=True)
 class Telemetry:
     """Snapshot for HEARTBEAT, SYS_STATUS, ATTITUDE(_QUATERNION), LOCAL/GLOBAL_POSITION, VFR_HUD,
@@ -1787,7 +1801,7 @@ class Autopilot:
         ValueError with the reason for an invalid one (the caller refuses it; the state is
         unchanged)."""
         tg = validate_target(target, self._n)
-        return replace(state, ob_target=tg, ob_prev_s=state.ob_last_s, ob_last_s=float(t_s))
+        return _set_ob(state, tg, state.ob_last_s, float(t_s))
 
     # =========================================================================================
     # Telemetry

@@ -26,7 +26,14 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.params import ConfigError
 from companion.types import ImuSample
+from mavlink_bridge.cli import (
+    add_security_arguments,
+    describe_security,
+    security_counters,
+    security_from_args,
+)
 from mavlink_bridge.connection import MavConnection
+from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
 from sitl_plant.autopilot.geo import GeoPoint
@@ -104,7 +111,9 @@ class PlantProcess:
                  peer_timeout_s: float = 3.0, peer_start_timeout_s: float = 60.0,
                  truth_path: Path | None = None,
                  scenario_start_s: float = 0.0, seed: int | None = None,
-                 tuned_pid: bool = False) -> None:
+                 tuned_pid: bool = False,
+                 signing: SigningConfig | None = None,
+                 allow_sources: SourceAllowList | None = None) -> None:
         """``transports`` (by link name) replaces opening the links' URLs — e.g. in-memory
         transports in tests. ``tlog_path`` records every frame sent and received (tlog
         format: 8-byte big-endian µs timestamp of simulation time, then the frame).
@@ -115,7 +124,9 @@ class PlantProcess:
         ground-truth CSV (:mod:`sitl_plant.truthlog`). ``scenario_start_s``: simulation time
         at which the scenario's disturbances start (their t = 0). ``seed`` overrides the
         scenario's; ``tuned_pid``: the autopilot's cascade flies with the scenario's
-        ``[controller.pid]`` gains instead of PX4's defaults."""
+        ``[controller.pid]`` gains instead of PX4's defaults. ``signing`` / ``allow_sources``:
+        MAVLink 2 signing and the command allow-list on every link
+        (:mod:`mavlink_bridge.signing`)."""
         from sitl_plant.autopilot.build import build_autopilot
         from sitl_plant.scenario import load_scenario
         from sitl_plant.sim import SimSwitches, Simulation
@@ -140,7 +151,8 @@ class PlantProcess:
                 else:
                     transport = open_transport(parse_endpoint(spec.url))
                 conn = MavConnection(transport, system_id=system_id, component_id=1,
-                                     clock=lambda: self.sim.time_s)
+                                     clock=lambda: self.sim.time_s, signing=signing,
+                                     allow_sources=allow_sources, log=self.log)
                 opened.append(Link(spec.name, conn, streams.StreamSchedule(spec.mode,
                                                                            spec.sitl_extras)))
         except BaseException:
@@ -161,6 +173,9 @@ class PlantProcess:
         self.peer_start_timeout_s = float(peer_start_timeout_s)
         self.peer_engaged = False  # the peer answered and is waited for each step
         self.peer_stalls = 0  # times the peer did not answer in time
+        self.peer_reengaged = 0  # times a stalled peer answered again and was waited for again
+        self._stalled_ns = -1  # ts1 of the tick the peer last failed to answer
+        self._revived = False  # a stalled peer answered a tick sent after its stall
         self._expected_ns: int | None = None  # ts1 of the TIMESYNC request awaiting an answer
         self._peer_links: set[str] = set()
         self.truth = None
@@ -204,10 +219,18 @@ class PlantProcess:
             from sitl_plant.truthlog import truth_row
             self.truth.write(truth_row(t, self.sim, srv.state.q_sp_wxyz))
         self.pending = self.sim.advance(cmd, self.every)
-        srv.publish(t, events)
-        if self.peer is not None:
-            self._expected_ns = round(t * 1e9)
-            self._send_tick()
+        # one datagram per link for the step's telemetry and tick (on loopback every send
+        # wakes the receiver: the largest cost of a lockstep chain)
+        for link in srv.links:
+            link.conn.hold()
+        try:
+            srv.publish(t, events)
+            if self.peer is not None:
+                self._expected_ns = round(t * 1e9)
+                self._send_tick()
+        finally:
+            for link in srv.links:
+                link.conn.flush()
         if self.tlog is not None:
             self.tlog.flush()
 
@@ -222,8 +245,16 @@ class PlantProcess:
         srv = self.server
         ok = False
         for sysid, compid, ts1, name in srv.timesync_replies:
-            if (sysid, compid) == self.peer and ts1 == self._expected_ns:
+            if (sysid, compid) != self.peer:
+                continue
+            if ts1 == self._expected_ns:
                 ok = True
+                self._peer_links.add(name)
+            elif not self.peer_engaged and ts1 > self._stalled_ns >= 0:
+                # A stalled peer (or a restarted one) answering any tick sent since the
+                # stall: the loop runs unpaced meanwhile, so the answer to the *current*
+                # tick can never have arrived yet; it is awaited from the next step on.
+                self._revived = True
                 self._peer_links.add(name)
         srv.timesync_replies.clear()
         return ok
@@ -234,7 +265,14 @@ class PlantProcess:
             return
         first = not self.peer_engaged and self.peer_stalls == 0
         if not self.peer_engaged and not first:
-            return  # stalled before: not waited for until it answers again
+            if not self._revived:
+                return  # stalled before: not waited for until it answers again
+            self._revived = False
+            self.peer_engaged = True
+            self.peer_reengaged += 1
+            sysid, compid = self.peer  # type: ignore[misc]
+            self.log(f"sitl-plant: lockstep peer {sysid}/{compid} answers again at "
+                     f"t = {t:.3f} s: waiting for it each step again")
         wall0 = time.monotonic()
         deadline = wall0 + (self.peer_start_timeout_s if first else self.peer_timeout_s)
         # A tick or its answer lost on the way (a lossy link) is healed by sending the tick
@@ -265,6 +303,8 @@ class PlantProcess:
                         link.conn.send(hb)
         self.peer_engaged = False
         self.peer_stalls += 1
+        self._stalled_ns = self._expected_ns if self._expected_ns is not None else 0
+        self._revived = False
         sysid, compid = self.peer  # type: ignore[misc]
         self.log(f"sitl-plant: lockstep peer {sysid}/{compid} did not answer within "
                  f"{deadline - wall0:g} s at t = {t:.3f} s: going on without it")
@@ -300,7 +340,11 @@ class PlantProcess:
                         break
                     fds = self.filenos()
                     if fds:
-                        select.select(fds, [], [], wait)
+                        if select.select(fds, [], [], wait)[0]:
+                            # read now (else select returns at once until the deadline: a
+                            # spinning loop); handled at the coming step's time, as it would
+                            # be by that step's own poll
+                            self.server.poll_links(self.sim.time_s)
                     else:
                         time.sleep(wait)
                     if wait > dt:  # late data between steps is handled at the next step
@@ -346,6 +390,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tuned-pid", action="store_true",
                    help="the autopilot's PID cascade uses the scenario's [controller.pid] "
                         "gains (default: PX4's defaults)")
+    add_security_arguments(p, "every link of the plant")
     return p
 
 
@@ -377,11 +422,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.lockstep_peer is not None and not args.lockstep:
             raise ConfigError("--lockstep-peer needs --lockstep")
+        sec = security_from_args(args)
         proc = PlantProcess(args.scenario, links, home=args.home, system_id=args.sysid,
                             tlog_path=args.tlog, lockstep_peer=args.lockstep_peer,
                             peer_timeout_s=args.peer_timeout, truth_path=args.truth,
                             scenario_start_s=args.scenario_start, seed=args.seed,
-                            tuned_pid=args.tuned_pid)
+                            tuned_pid=args.tuned_pid, signing=sec.signing,
+                            allow_sources=sec.allow_sources)
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
@@ -395,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
              + ", ".join(f"{s.name}={s.url}" for s in links)
              + (", lockstep" if args.lockstep else f", speed {args.speed:g}")
              + (f" with peer {args.lockstep_peer[0]}:{args.lockstep_peer[1]}"
-                if args.lockstep_peer else ""))
+                if args.lockstep_peer else "") + "; " + describe_security(sec))
     try:
         proc.run(speed=args.speed, lockstep=args.lockstep, duration_s=args.duration,
                  stop=lambda: stopping["flag"])
@@ -403,6 +450,12 @@ def main(argv: list[str] | None = None) -> int:
         proc.close()
         for s, h in old.items():
             signal.signal(s, h)
+        if sec.signing is not None or sec.allow_sources is not None:
+            for link in proc.server.links:
+                proc.log(security_counters(f"sitl-plant: link {link.name}", link.conn.stats))
+        if proc.peer is not None:
+            proc.log(f"sitl-plant: lockstep peer stalled {proc.peer_stalls} time(s), "
+                     f"re-engaged {proc.peer_reengaged} time(s)")
     proc.log("sitl-plant: stopped")
     return 0
 

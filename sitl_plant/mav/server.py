@@ -10,6 +10,7 @@ params = defaults, UNSUPPORTED for anything unknown.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,7 +19,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.types import ImuSample
-from mavlink_bridge.connection import MavConnection, ReceivedMessage
+from mavlink_bridge.connection import MavConnection, ReceivedMessage, timing_log
 from sitl_plant.autopilot import core
 from sitl_plant.autopilot.mission import MissionServer
 from sitl_plant.autopilot.modes import FlightMode, decode_main_sub
@@ -77,6 +78,10 @@ class AutopilotServer:
         # TIMESYNC answers received (sysid, compid, ts1 ns, link name), for the lockstep peer
         # logic of the process; it clears the list.
         self.timesync_replies: list[tuple[int, int, int, str]] = []
+        # benchmarks/realtime_loop.py only (NDOB_TIMING_DIR set): "p" rows (sim time, ATTITUDE
+        # time_boot_ms or -1, monotonic wall time after the step's telemetry went out) and
+        # "c" rows (sim time, frame seq, monotonic wall time an offboard setpoint was read)
+        self._timing = timing_log("plant")
 
     def snapshot(self) -> telemetry.Snapshot:
         return telemetry.Snapshot(self.autopilot.telemetry(self.state), self.imu)
@@ -152,6 +157,8 @@ class AutopilotServer:
             return
         if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET",
                      "SET_ACTUATOR_CONTROL_TARGET"):
+            if self._timing is not None:
+                self._timing.row("c", now_s, msg.get_seq(), time.monotonic())
             if self._ours(msg):
                 try:
                     target = _offboard_target(msg, lambda: self.autopilot.telemetry(self.state))
@@ -285,7 +292,21 @@ class AutopilotServer:
         self._log(f"STATUSTEXT {text}")
 
     def publish(self, now_s: float, events: list[Any]) -> None:
-        """Events of the last control step, then whatever telemetry is due on each link."""
+        """Events of the last control step, then whatever telemetry is due on each link
+        (each link's messages go out together: one datagram, not one per message)."""
+        for link in self.links:
+            link.conn.hold()
+        try:
+            built = self._publish(now_s, events)
+        finally:
+            for link in self.links:
+                link.conn.flush()
+        if self._timing is not None:
+            att = built.get(streams.ATTITUDE)
+            self._timing.row("p", now_s, -1 if att is None else att.time_boot_ms,
+                             time.monotonic())
+
+    def _publish(self, now_s: float, events: list[Any]) -> dict[int, Any]:
         for ev in events:
             self._event(ev)
         for m in self.params.poll(now_s):
@@ -301,14 +322,18 @@ class AutopilotServer:
         mc = (snap.mission_seq, snap.mission_total, snap.mission_state)
         changed = mc != self._last_mission_current
         self._last_mission_current = mc
+        built: dict[int, Any] = {}  # one message per id and step, packed for each link
         for link in self.links:
             due = link.streams.due(now_s)
             if changed and streams.MISSION_CURRENT not in due:
                 due.append(streams.MISSION_CURRENT)
             for mid in due:
-                m = telemetry.build(mid, snap)
+                if mid not in built:
+                    built[mid] = telemetry.build(mid, snap)
+                m = built[mid]
                 if m is not None:
                     link.conn.send(m)
+        return built
 
     def _event(self, ev: Any) -> None:
         if isinstance(ev, core.StatusText):

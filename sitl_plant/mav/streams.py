@@ -50,6 +50,7 @@ class StreamSchedule:
     sitl_extras: bool = False
     _interval_s: dict[int, float] = field(default_factory=dict)
     _next_s: dict[int, float] = field(default_factory=dict)
+    _earliest_s: float = -math.inf  # no message is due before this (due()'s fast path)
 
     def __post_init__(self) -> None:
         if self.mode not in DEFAULT_RATES_HZ:
@@ -74,6 +75,7 @@ class StreamSchedule:
         below-minimum interval (the caller answers DENIED)."""
         if not math.isfinite(interval_us):
             raise ValueError("interval is not finite")
+        self._earliest_s = -math.inf
         if interval_us == -1:
             self._interval_s.pop(msg_id, None)
             self._next_s.pop(msg_id, None)
@@ -91,17 +93,25 @@ class StreamSchedule:
             iv = interval_us * 1e-6
         self._interval_s[msg_id] = iv
         self._next_s[msg_id] = now_s
+        self._earliest_s = -math.inf
 
     def due(self, now_s: float) -> list[int]:
         """Message ids due at ``now_s``; each one's next time advances by its interval (no
         burst catch-up after a pause)."""
+        if now_s + 1e-9 < self._earliest_s:
+            return []
         out = []
+        earliest = math.inf
+        next_s = self._next_s
         for mid, iv in self._interval_s.items():
-            nxt = self._next_s.get(mid, now_s)
+            nxt = next_s.get(mid, now_s)
             if now_s + 1e-9 >= nxt:
                 out.append(mid)
                 nxt += iv
                 if nxt <= now_s:
                     nxt = now_s + iv
-                self._next_s[mid] = nxt
+                next_s[mid] = nxt
+            if nxt < earliest:
+                earliest = nxt
+        self._earliest_s = earliest
         return out
