@@ -19,6 +19,7 @@ pytest.importorskip("mavsdk")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan  # noqa: E402
 from mavsdk.logging import log_subscribe  # noqa: E402
+from netutil import start_logged  # noqa: E402
 
 from companion.flightlog import read_csv_rows, read_flight_log  # noqa: E402
 from companion.geo import PX4_SITL_HOME, MapProjection  # noqa: E402
@@ -32,9 +33,6 @@ WAYPOINTS_NED = [(0.0, 0.0, -3.0), (1.5, 0.0, -3.0), (1.5, 0.0, -4.5), (0.0, 0.0
                  (0.0, 1.0, -4.0)]
 
 
-def _start(argv: list[str], log: Path) -> subprocess.Popen:
-    fh = open(log, "w")  # noqa: SIM115 - the child keeps it
-    return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
 
 
 async def _upload(port: int) -> None:
@@ -59,20 +57,20 @@ async def _upload(port: int) -> None:
 def test_mavsdk_mission_flown_by_the_companion_within_10_cm(tmp_path):
     p_onb, p_comp, p_gcs, p_api = free_udp_ports(4)
     scen = str(SCENARIO_DIR / "cleaning.toml")
-    plant = _start([str(BIN / "sitl-plant"), "--scenario", scen, "--lockstep",
+    plant = start_logged([str(BIN / "sitl-plant"), "--scenario", scen, "--lockstep",
                     "--lockstep-peer", "1:191", "--scenario-start", f"{START_S:g}",
                     "--onboard", f"udpout://127.0.0.1:{p_onb}",
                     "--gcs", f"udpout://127.0.0.1:{p_gcs}", "--api",
                     f"udpout://127.0.0.1:{p_api}", "--truth", str(tmp_path / "truth.csv")],
                    tmp_path / "plant.log")
-    bridge = _start([str(BIN / "mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onb}",
+    bridge = start_logged([str(BIN / "mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onb}",
                      "--endpoint", f"companion=udpin://127.0.0.1:{p_comp}"],
                     tmp_path / "bridge.log")
     comp = None
     try:
         # time stands still in the plant until the companion joins: MAVSDK uploads meanwhile
         asyncio.run(_upload(p_api))
-        comp = _start([str(BIN / "companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
+        comp = start_logged([str(BIN / "companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
                        "--trajectory", "mission", "--gains", scen, "--start-at", f"{START_S:g}",
                        "--lockstep", "--log", str(tmp_path / "companion.csv")],
                       tmp_path / "companion.log")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from netutil import free_udp_ports
+from netutil import free_udp_ports, kill_groups, start_logged
 from pymavlink import mavutil
 
 from companion.flightlog import read_csv_rows, read_flight_log
@@ -28,20 +28,8 @@ MAIN_AUTO, SUB_LAND, MAIN_OFFBOARD = 4, 6, 6
 ARMED = 128
 
 
-def _start(argv: list[str], log: Path) -> subprocess.Popen:
-    fh = open(log, "w")  # noqa: SIM115 - closed with the process by the OS
-    return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
 
 
-def _kill(*procs: subprocess.Popen) -> None:
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
 
 
 def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout_s: float,
@@ -111,7 +99,7 @@ class Gcs:
 
 def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9(tmp_path):
     ports = tuple(free_udp_ports(3))
-    plant = _start(_plant(ports, tmp_path, "--lockstep", "--lockstep-peer", "1:191",
+    plant = start_logged(_plant(ports, tmp_path, "--lockstep", "--lockstep-peer", "1:191",
                           "--peer-timeout", "1"), tmp_path / "plant.log")
     procs = [plant]
     gcs: Gcs | None = None
@@ -123,7 +111,7 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
         # PX4's default COM_OBL_RC_ACT is 0 (Position → Hold here, no RC): land instead
         gcs.set_param("COM_OBL_RC_ACT", 4, True)
         gcs.set_param("GF_MAX_HOR_DIST", FENCE_M, False)
-        c1 = _start([*comp_argv, "--log", str(tmp_path / "c1.csv")], tmp_path / "c1.log")
+        c1 = start_logged([*comp_argv, "--log", str(tmp_path / "c1.csv")], tmp_path / "c1.log")
         procs.append(c1)
         _wait_for(tmp_path / "c1.log", "Offboard: fly", c1, 60)
         time.sleep(0.5)
@@ -144,7 +132,7 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
         plog = (tmp_path / "plant.log").read_text()
         assert "did not answer within 1 s" in plog
         # a restarted companion is waited for again and flies again
-        c2 = _start([*comp_argv, "--log", str(tmp_path / "c2.csv")], tmp_path / "c2.log")
+        c2 = start_logged([*comp_argv, "--log", str(tmp_path / "c2.csv")], tmp_path / "c2.log")
         procs.append(c2)
         _wait_for(tmp_path / "c2.log", "Offboard: fly", c2, 60)
         assert "answers again" in (tmp_path / "plant.log").read_text()
@@ -157,7 +145,7 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
     finally:
         if gcs is not None:
             gcs.close()
-        _kill(*procs)
+        kill_groups(*procs)
     _, cols, truth = read_csv_rows(tmp_path / "truth.csv")
     c = {n: i for i, n in enumerate(cols)}
     t = truth[:, c["t_s"]]
@@ -199,10 +187,10 @@ def test_plant_restarted_under_a_reconnecting_companion(tmp_path):
     3 s heartbeat timeout aborts (setpoints stop); --reconnect waits for the autopilot; a new
     plant on the same ports is flown again from the start."""
     ports = tuple(free_udp_ports(3))
-    plant = _start(_plant(ports, tmp_path), tmp_path / "plant1.log")
+    plant = start_logged(_plant(ports, tmp_path), tmp_path / "plant1.log")
     procs = [plant]
     try:
-        comp = _start([str(BIN / "companion"), "--connect", f"udpin://127.0.0.1:{ports[0]}",
+        comp = start_logged([str(BIN / "companion"), "--connect", f"udpin://127.0.0.1:{ports[0]}",
                        "--mode", "attitude", "--reconnect", "--log", str(tmp_path / "c.csv")],
                       tmp_path / "c.log")
         procs.append(comp)
@@ -216,10 +204,10 @@ def test_plant_restarted_under_a_reconnecting_companion(tmp_path):
         assert 2.5 <= took <= 6.0, took
         time.sleep(1.0)
         (tmp_path / "p2").mkdir()
-        procs.append(_start(_plant(ports, tmp_path / "p2"), tmp_path / "plant2.log"))
+        procs.append(start_logged(_plant(ports, tmp_path / "p2"), tmp_path / "plant2.log"))
         _wait_for(tmp_path / "c.log", "Offboard: goto start", comp, 30, count=2)
         assert comp.poll() is None
         phases, rows = read_flight_log(tmp_path / "c.csv.1")
         assert rows.shape[0] > 50
     finally:
-        _kill(*procs)
+        kill_groups(*procs)

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from netutil import kill_groups, start_logged
 from pymavlink import mavutil
 
 from companion.flightlog import read_flight_log
@@ -124,33 +125,25 @@ def test_attitude_mode_through_a_lossy_bridge(tmp_path):
     assert "companion" in json.dumps(stats)
 
 
-def _start(argv: list[str], log: Path) -> subprocess.Popen:
-    fh = open(log, "w")  # noqa: SIM115 - closed with the process by the OS
-    return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def _stop(*procs: subprocess.Popen) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def test_companion_aborts_when_the_plant_dies(tmp_path):
     """The plant is SIGKILLed mid-flight: the companion's lockstep clock runs on after 5 s of
     silence, the heartbeat times out 3 s later, it aborts (exit 1) and stops sending."""
     p_onb, p_comp, p_gcs, p_api = free_udp_ports(4)
-    plant = _start([str(BIN / "sitl-plant"), "--scenario", "sitl", "--lockstep",
+    plant = start_logged([str(BIN / "sitl-plant"), "--scenario", "sitl", "--lockstep",
                     "--lockstep-peer", "1:191", "--onboard", f"udpout://127.0.0.1:{p_onb}",
                     "--gcs", f"udpout://127.0.0.1:{p_gcs}", "--api",
                     f"udpout://127.0.0.1:{p_api}"], tmp_path / "plant.log")
-    bridge = _start([str(BIN / "mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onb}",
+    bridge = start_logged([str(BIN / "mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onb}",
                      "--endpoint", f"companion=udpin://127.0.0.1:{p_comp}"],
                     tmp_path / "bridge.log")
     comp = None
     try:
         time.sleep(0.3)
-        comp = _start([str(BIN / "companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
+        comp = start_logged([str(BIN / "companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
                        "--mode", "attitude", "--lockstep", "--log", str(tmp_path / "c.csv")],
                       tmp_path / "companion.log")
         deadline = time.monotonic() + 120
@@ -169,7 +162,7 @@ def test_companion_aborts_when_the_plant_dies(tmp_path):
         assert "heartbeat lost" in text and "aborted" in text
         assert 5.0 <= took <= 15.0, took
     finally:
-        _stop(*(p for p in (comp, bridge, plant) if p is not None))
+        kill_groups(*(p for p in (comp, bridge, plant) if p is not None))
 
 
 @pytest.mark.parametrize("bad", [["--mode", "sideways"], ["--duration", "-1"],

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from netutil import free_udp_ports
+from netutil import free_udp_ports, kill_groups, start_logged
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
@@ -28,20 +28,8 @@ WRONG = hashlib.sha256(b"somebody else").digest()
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
-def _start(argv: list[str], log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    fh = open(log, "w")  # noqa: SIM115 - closed with the process by the OS
-    return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True, env=env)
 
 
-def _kill(*procs: subprocess.Popen) -> None:
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
 
 
 def _interrupt(p: subprocess.Popen, timeout_s: float = 10.0) -> int:
@@ -134,12 +122,12 @@ def test_signed_flight_through_the_bridge_and_intruders_change_nothing(tmp_path)
     os.chmod(keyfile, 0o600)
     sec = ["--signing-key-file", str(keyfile), "--require-signing"]
     p_onb, p_comp, p_gcs, p_api = free_udp_ports(4)
-    plant = _start([str(BIN / "sitl-plant"), "--scenario", "sitl", "--lockstep",
+    plant = start_logged([str(BIN / "sitl-plant"), "--scenario", "sitl", "--lockstep",
                     "--lockstep-peer", "1:191", "--peer-timeout", "1",
                     "--onboard", f"udpout://127.0.0.1:{p_onb}",
                     "--gcs", f"udpout://127.0.0.1:{p_gcs}", "--api", f"udpout://127.0.0.1:{p_api}",
                     *sec, "--allow-sysid", "1,255"], tmp_path / "plant.log")
-    bridge = _start([str(BIN / "mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onb}",
+    bridge = start_logged([str(BIN / "mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onb}",
                      "--endpoint", f"companion=udpin://127.0.0.1:{p_comp}",
                      "--stats-interval", "0", *sec], tmp_path / "bridge.log")
     procs = [plant, bridge]
@@ -155,7 +143,7 @@ def test_signed_flight_through_the_bridge_and_intruders_change_nothing(tmp_path)
                 gcs.land_mode(who)
         acks, armed = gcs.acks(1.0)
         assert acks == [] and not armed
-        comp = _start([str(BIN / "companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
+        comp = start_logged([str(BIN / "companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
                        "--mode", "attitude", "--lockstep", "--duration", "2", *sec],
                       tmp_path / "companion.log")
         procs.append(comp)
@@ -187,7 +175,7 @@ def test_signed_flight_through_the_bridge_and_intruders_change_nothing(tmp_path)
     finally:
         if gcs is not None:
             gcs.close()
-        _kill(*procs)
+        kill_groups(*procs)
 
 
 def test_wrong_key_companion_is_rejected_and_never_flies(tmp_path):
@@ -195,12 +183,12 @@ def test_wrong_key_companion_is_rejected_and_never_flies(tmp_path):
     keyfile.write_bytes(KEY)  # 32 raw bytes
     wrongfile.write_text(WRONG.hex())
     p_onb, p_gcs, p_api = free_udp_ports(3)
-    plant = _start([str(BIN / "sitl-plant"), "--scenario", "sitl",
+    plant = start_logged([str(BIN / "sitl-plant"), "--scenario", "sitl",
                     "--onboard", f"udpout://127.0.0.1:{p_onb}",
                     "--gcs", f"udpout://127.0.0.1:{p_gcs}", "--api", f"udpout://127.0.0.1:{p_api}",
                     "--signing-key-env", "PLANT_KEY", "--require-signing"],
                    tmp_path / "plant.log", env={**os.environ, "PLANT_KEY": KEY.hex()})
-    comp = _start([str(BIN / "companion"), "--connect", f"udpin://127.0.0.1:{p_onb}",
+    comp = start_logged([str(BIN / "companion"), "--connect", f"udpin://127.0.0.1:{p_onb}",
                    "--mode", "attitude", "--signing-key-file", str(wrongfile),
                    "--require-signing"], tmp_path / "companion.log")
     try:
@@ -218,7 +206,7 @@ def test_wrong_key_companion_is_rejected_and_never_flies(tmp_path):
         assert onb["bad_signature"] > 0 and onb["signed_in"] == 0
         assert KEY.hex() not in plog and KEY.hex() not in clog
     finally:
-        _kill(comp, plant)
+        kill_groups(comp, plant)
 
 
 def test_defaults_bind_to_loopback_and_keys_never_come_from_the_command_line(tmp_path):
@@ -236,7 +224,7 @@ def test_defaults_bind_to_loopback_and_keys_never_come_from_the_command_line(tmp
     try:
         _, err = p.communicate(timeout=30)
     finally:
-        _kill(p)
+        kill_groups(p)
     assert p.returncode == 0, err
     assert err.count("(bound 127.0.0.1:") == 2 and "0.0.0.0" not in err
     # no option takes a key literal; bad key sources are refused (exit 2, naming them)
