@@ -174,9 +174,8 @@ class Companion:
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
         self._lockstep = False
-        conn_clock = clock if clock is not None else None
         self.link = CompanionLink(
-            companion_connection(transport, clock=conn_clock or self._clock, signing=signing,
+            companion_connection(transport, clock=clock or self._clock, signing=signing,
                                  allow_sources=allow_sources, log=self._log), log=self._log)
         self._wall_clock = clock is None
         self.airframe = load_airframe(config.airframe)

@@ -42,7 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.flightlog import COLUMNS as FLIGHT_COLUMNS
 from companion.flightlog import read_csv_rows, read_flight_log
+from companion.geometry import wrap_pi
 from sitl_plant.logs import RunLog, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
 from sitl_plant.scenario import Scenario
@@ -234,43 +236,45 @@ def join_logs(scenario: Scenario, truth_csv: Path, companion_csv: Path,
     rows = [(i, ti.get(int(k))) for i, k in enumerate(np.round(comp[:, 0] / dt))]
     rows = [(i, j) for i, j in rows if j is not None]
     tc = {c: k for k, c in enumerate(tcols)}
-    from companion.flightlog import COLUMNS as CC
-
-    cc = {c: k for k, c in enumerate(CC)}
+    cc = {c: k for k, c in enumerate(FLIGHT_COLUMNS)}
+    ned, frd = ("n", "e", "d"), ("x", "y", "z")
+    # Each run-log column, in order: (True, truth column) or (False, companion column);
+    # t_s, the errors and the attitude setpoint are filled in below.
+    src: list[tuple[bool, int]] = [(False, cc["t_traj_s"])]
+    src += [(True, tc[f"pos_{a}_m"]) for a in ned] + [(True, tc[f"vel_{a}_m_s"]) for a in ned]
+    src += [(True, tc[c]) for c in ("roll_rad", "pitch_rad", "yaw_rad", "p_rad_s", "q_rad_s",
+                                    "r_rad_s")]
+    src += [(False, cc[f"ref_pos_{a}_m"]) for a in ned]
+    src += [(False, cc[f"ref_vel_{a}_m_s"]) for a in ned]
+    sp_at = len(src)
+    src += [(False, cc[c]) for c in ("roll_sp_rad", "pitch_sp_rad", "yaw_sp_rad")]
+    src += [(False, cc[f"est_pos_{a}_m"]) for a in ned]
+    src += [(False, cc[f"est_vel_{a}_m_s"]) for a in ned]
+    src += [(False, cc[c]) for c in ("est_roll_rad", "est_pitch_rad", "est_yaw_rad",
+                                     "thrust_req_n")]
+    src += [(False, cc[f"tau_req_{a}_nm"]) for a in frd]
+    src += [(True, tc["thrust_n"])] + [(True, tc[f"tau_{a}_nm"]) for a in frd]
+    src += [(True, tc[f"rotor{k}_rad_s"]) for k in range(af.n_rotors)]
+    src += [(True, tc[f"dp_true_{a}_m_s2"]) for a in ned]
+    src += [(False, cc[f"dp_hat_{a}_m_s2"]) for a in ned]
+    src += [(True, tc[f"deta_true_{a}_rad_s2"]) for a in frd]
+    src += [(False, cc[f"deta_hat_{a}_rad_s2"]) for a in frd]
+    src += [(True, tc[f"wind_{a}_m_s"]) for a in ned]
+    ap_sp = [tc[c] for c in ("ap_roll_sp_rad", "ap_pitch_sp_rad", "ap_yaw_sp_rad")]
+    pos_at, ref_at, eul_at = 1, 13, 7
     cols = run_columns(af.n_rotors)
+    assert len(src) + 2 == len(cols)
     log = RunLog(cols, len(rows), out_csv)
     for i, j in rows:
         tr, cr = truth[j], comp[i]
-        pos = tr[[tc["pos_n_m"], tc["pos_e_m"], tc["pos_d_m"]]]
-        ref = cr[[cc["ref_pos_n_m"], cc["ref_pos_e_m"], cc["ref_pos_d_m"]]]
-        euler = tr[[tc["roll_rad"], tc["pitch_rad"], tc["yaw_rad"]]]
-        sp = cr[[cc["roll_sp_rad"], cc["pitch_sp_rad"], cc["yaw_sp_rad"]]]
-        if not np.all(np.isfinite(sp)):  # position setpoints: the autopilot's attitude loop's
-            sp = tr[[tc["ap_roll_sp_rad"], tc["ap_pitch_sp_rad"], tc["ap_yaw_sp_rad"]]]
-        d_att = (euler - sp + math.pi) % (2 * math.pi) - math.pi
-        att_err = float(np.sqrt(np.sum(d_att ** 2))) if np.all(np.isfinite(sp)) else math.nan
-
-        def t_(name: str, tr=tr) -> float:
-            return float(tr[tc[name]])
-
-        def c_(name: str, cr=cr) -> float:
-            return float(cr[cc[name]])
-
-        row = [c_("t_traj_s"), *pos, *(t_(f"vel_{a}_m_s") for a in "ned"), *euler,
-               t_("p_rad_s"), t_("q_rad_s"), t_("r_rad_s"),
-               *ref, *(c_(f"ref_vel_{a}_m_s") for a in "ned"), *sp,
-               *(c_(f"est_pos_{a}_m") for a in "ned"), *(c_(f"est_vel_{a}_m_s") for a in "ned"),
-               c_("est_roll_rad"), c_("est_pitch_rad"), c_("est_yaw_rad"),
-               c_("thrust_req_n"), *(c_(f"tau_req_{a}_nm") for a in "xyz"),
-               t_("thrust_n"), *(t_(f"tau_{a}_nm") for a in "xyz"),
-               *(t_(f"rotor{k}_rad_s") for k in range(af.n_rotors)),
-               *(t_(f"dp_true_{a}_m_s2") for a in "ned"),
-               *(c_(f"dp_hat_{a}_m_s2") for a in "ned"),
-               *(t_(f"deta_true_{a}_rad_s2") for a in "xyz"),
-               *(c_(f"deta_hat_{a}_rad_s2") for a in "xyz"),
-               *(t_(f"wind_{a}_m_s") for a in "ned"),
-               float(np.linalg.norm(pos - ref)), att_err]
-        assert len(row) == len(cols), (len(row), len(cols))
-        log.append(np.array(row, dtype=float))
+        row = np.array([tr[k] if from_truth else cr[k] for from_truth, k in src] + [0.0, 0.0])
+        if not np.all(np.isfinite(row[sp_at:sp_at + 3])):
+            # position setpoints: the attitude setpoint is the autopilot's attitude loop's
+            row[sp_at:sp_at + 3] = tr[ap_sp]
+        sp = row[sp_at:sp_at + 3]
+        row[-2] = np.linalg.norm(row[pos_at:pos_at + 3] - row[ref_at:ref_at + 3])
+        row[-1] = (float(np.sqrt(np.sum(wrap_pi(row[eul_at:eul_at + 3] - sp) ** 2)))
+                   if np.all(np.isfinite(sp)) else math.nan)
+        log.append(row)
     log.close()
     return log

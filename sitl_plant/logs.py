@@ -92,3 +92,25 @@ class RunLog:
                 self._write_pending()
             self._fh.close()
             self._fh = None
+
+
+def lumped_disturbances(s, po, mass_kg: float, inv_j: list[float]
+                        ) -> tuple[list[float], list[float]]:
+    """(d_p NED m/s², d_η FRD rad/s²) as the observers define them — everything but the
+    rotors and gravity — from the state ``s`` and the last physics step's output ``po``
+    (a PlantOutput). Python floats: this runs every control step, where numpy's per-call
+    overhead on 3-vectors would dominate."""
+    qw, qx, qy, qz = s.q_wxyz.tolist()
+    fx, fy, fz = po.specific_force_frd_m_s2.tolist()
+    fz += po.thrust_n / mass_kg
+    dp = [
+        (1.0 - 2.0 * (qy * qy + qz * qz)) * fx + 2.0 * (qx * qy - qw * qz) * fy
+        + 2.0 * (qx * qz + qw * qy) * fz,
+        2.0 * (qx * qy + qw * qz) * fx + (1.0 - 2.0 * (qx * qx + qz * qz)) * fy
+        + 2.0 * (qy * qz - qw * qx) * fz,
+        2.0 * (qx * qz - qw * qy) * fx + 2.0 * (qy * qz + qw * qx) * fy
+        + (1.0 - 2.0 * (qx * qx + qy * qy)) * fz,
+    ]
+    deta = [a - b * c for a, b, c in zip(po.ang_accel_frd_rad_s2.tolist(),
+                                         po.torque_frd_nm.tolist(), inv_j, strict=True)]
+    return dp, deta

@@ -32,7 +32,7 @@ from companion.types import (
     StateEstimate,
     TrajectoryPoint,
 )
-from sitl_plant.logs import RunLog, run_columns
+from sitl_plant.logs import RunLog, lumped_disturbances, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
 from sitl_plant.physics import ExternalInputs, RigidBodyState
 from sitl_plant.scenario import Scenario
@@ -95,7 +95,7 @@ def run_inproc(
     ctrl = build_controller(controller, scenario)
     use_ekf = scenario.estimator_enabled
     traj = scenario.trajectory
-    inv_j = 1.0 / af.inertia_kg_m2
+    inv_j = (1.0 / af.inertia_kg_m2).tolist()
     m = af.mass_kg
     every = scenario.control_every
     dt_c = scenario.control_dt_s
@@ -170,7 +170,7 @@ def _log_row(
     po,  # PlantOutput | None
     ext: ExternalInputs,
     m: float,
-    inv_j: np.ndarray,
+    inv_j: list[float],
 ) -> None:
     # Python floats, not numpy on 3-vectors: a row is ~60 scalars and numpy's per-call
     # overhead would dominate (this runs every control step).
@@ -178,20 +178,7 @@ def _log_row(
     pos = s.pos_ned_m.tolist()
     if po is not None:
         thrust, tau = po.thrust_n, po.torque_frd_nm.tolist()
-        # Lumped disturbances as the observers define them: everything but rotors and gravity.
-        qw, qx, qy, qz = s.q_wxyz.tolist()
-        fx, fy, fz = po.specific_force_frd_m_s2.tolist()
-        fz += thrust / m
-        dp_true = [
-            (1.0 - 2.0 * (qy * qy + qz * qz)) * fx + 2.0 * (qx * qy - qw * qz) * fy
-            + 2.0 * (qx * qz + qw * qy) * fz,
-            2.0 * (qx * qy + qw * qz) * fx + (1.0 - 2.0 * (qx * qx + qz * qz)) * fy
-            + 2.0 * (qy * qz - qw * qx) * fz,
-            2.0 * (qx * qz - qw * qy) * fx + 2.0 * (qy * qz + qw * qx) * fy
-            + (1.0 - 2.0 * (qx * qx + qy * qy)) * fz,
-        ]
-        deta_true = [a - b * c for a, b, c in zip(po.ang_accel_frd_rad_s2.tolist(), tau,
-                                                   inv_j.tolist(), strict=True)]
+        dp_true, deta_true = lumped_disturbances(s, po, m, inv_j)
     else:
         thrust = out.command.wrench.thrust_n
         tau = out.command.wrench.torque_frd_nm.tolist()

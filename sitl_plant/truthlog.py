@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from companion.geometry import quat_to_euler
+from sitl_plant.logs import lumped_disturbances
 from sitl_plant.sim import Simulation
 
 _AX = ("n", "e", "d")
@@ -28,28 +29,17 @@ def truth_columns(n_rotors: int) -> tuple[str, ...]:
             "ap_roll_sp_rad", "ap_pitch_sp_rad", "ap_yaw_sp_rad")
 
 
-def lumped_disturbances(sim: Simulation) -> tuple[np.ndarray, np.ndarray]:
-    """(d_p NED m/s², d_η FRD rad/s²) as the observers define them: everything but the rotors
-    and gravity, from the last physics step's output (zeros before the first step)."""
-    po = sim.output
-    if po is None:
-        return np.zeros(3), np.zeros(3)
-    af = sim.plant.airframe
-    s = sim.state
-    dp = s.rotation @ (po.specific_force_frd_m_s2 + np.array([0.0, 0.0, po.thrust_n
-                                                               / af.mass_kg]))
-    deta = po.ang_accel_frd_rad_s2 - po.torque_frd_nm / af.inertia_kg_m2
-    return dp, deta
-
-
 def truth_row(t_s: float, sim: Simulation,
               q_sp_wxyz: tuple[float, float, float, float] | None = None) -> list[float]:
     """The values of :func:`truth_columns` for the simulation's current state;
     ``q_sp_wxyz``: the autopilot's attitude setpoint (NaN when None)."""
     s, po = sim.state, sim.output
-    dp, deta = lumped_disturbances(sim)
-    thrust = po.thrust_n if po is not None else float("nan")
-    tau = po.torque_frd_nm if po is not None else (float("nan"),) * 3
+    if po is None:  # before the first physics step
+        thrust, tau, dp, deta = float("nan"), _NAN3, [0.0] * 3, [0.0] * 3
+    else:
+        af = sim.plant.airframe
+        thrust, tau = po.thrust_n, po.torque_frd_nm
+        dp, deta = lumped_disturbances(s, po, af.mass_kg, (1.0 / af.inertia_kg_m2).tolist())
     return [t_s, *s.pos_ned_m, *s.vel_ned_m_s, *s.euler_rad, *s.omega_frd_rad_s, thrust, *tau,
             *s.rotor_omega_rad_s, *dp, *deta, *sim.ext.wind_ned_m_s,
             *(quat_to_euler(np.array(q_sp_wxyz)) if q_sp_wxyz is not None else _NAN3)]

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as M
 
+from companion.flightlog import CsvRows
 from companion.params import ConfigError
 from companion.types import ImuSample
 from mavlink_bridge.cli import (
@@ -39,6 +40,7 @@ from mavlink_bridge.urls import parse_endpoint
 from sitl_plant.autopilot.geo import GeoPoint
 from sitl_plant.mav import streams, telemetry
 from sitl_plant.mav.server import AutopilotServer, Link
+from sitl_plant.truthlog import truth_columns, truth_row
 
 PX4_HOME = (47.397742, 8.545594, 488.0)
 
@@ -180,8 +182,6 @@ class PlantProcess:
         self._peer_links: set[str] = set()
         self.truth = None
         if truth_path is not None:
-            from companion.flightlog import CsvRows
-            from sitl_plant.truthlog import truth_columns
             self.truth = CsvRows(truth_path, truth_columns(self.scenario.airframe.n_rotors),
                                  f"scenario: {self.scenario.name}; scenario start "
                                  f"{scenario_start_s:g} s")
@@ -216,7 +216,6 @@ class PlantProcess:
             if isinstance(m, ImuSample):
                 srv.imu = m
         if self.truth is not None:
-            from sitl_plant.truthlog import truth_row
             self.truth.write(truth_row(t, self.sim, srv.state.q_sp_wxyz))
         self.pending = self.sim.advance(cmd, self.every)
         # one datagram per link for the step's telemetry and tick (on loopback every send
