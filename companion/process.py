@@ -534,24 +534,21 @@ class Companion:
 
     def run(self, *, stop: Callable[[], bool] = lambda: False, timeout_s: float | None = None,
             clock: Callable[[], float] = time.monotonic) -> Phase:
-        """Step at 1/dt on ``clock`` until DONE or ABORTED; ``stop()`` true → hand back.
-        Waits on the transport's descriptors between ticks. ``timeout_s`` (from the start):
-        stop requested, then 10 s more for the handback. Returns the final phase."""
+        """Real time: step when the autopilot's samples arrive, as PX4's controllers run on
+        each new sensor sample, so a sample waits for no timer (the plant sends each control
+        step's telemetry as one datagram). With no sample for ``1.5·dt`` the loop steps on
+        its own clock every ``dt`` (the link and offboard timeouts go on); ``stop()`` true →
+        hand back. ``timeout_s`` (from the start): stop requested, then 10 s more for the
+        handback. Returns the final phase."""
         dt = self.config.dt_s
+        conn = self.link.conn
+        target = self.link.target
         t0 = clock()
-        nxt = t0
-        late = 0
+        nxt = t0  # the next step on our own clock, while no samples come
+        buf: list[ReceivedMessage] = []
+        on_samples = 0
         while not self.finished:
             now = clock()
-            if now < nxt:
-                fds = self.link.conn.transport.filenos()
-                if fds:
-                    select.select(fds, [], [], nxt - now)
-                else:
-                    time.sleep(nxt - now)
-                continue
-            if now - nxt > dt:
-                late += 1
             if not self.stop_requested and (stop() or (timeout_s is not None
                                                          and now - t0 > timeout_s)):
                 self.request_stop()
@@ -560,12 +557,29 @@ class Companion:
             if timeout_s is not None and now - t0 > timeout_s + 10.0:
                 self._log("companion: handback did not finish")
                 break
-            self.step(now)
-            nxt += dt
-            if nxt < now - 10 * dt:  # far behind (suspended?): resynchronise
-                nxt = now + dt
-        if late:
-            self._log(f"companion: {late} of {self.steps} steps late by more than {dt:g} s")
+            fds = conn.transport.filenos()
+            if now < nxt:
+                if fds:
+                    select.select(fds, [], [], nxt - now)
+                else:
+                    time.sleep(min(nxt - now, dt))
+            self.link.begin_cycle()
+            fresh = False
+            for rm in conn.poll(0.0):
+                buf.append(rm)
+                if (not fresh and rm.msg.get_msgId() in _SAMPLE_IDS
+                        and (rm.system_id, rm.component_id) == target):
+                    fresh = True
+            now = clock()
+            if fresh or now >= nxt:
+                self.step(now, buf)
+                buf = []
+                if fresh:
+                    on_samples += 1
+                    nxt = now + 1.5 * dt  # the samples' own rate paces us meanwhile
+                else:
+                    nxt = max(nxt + dt, now - dt)  # far behind (suspended?): resynchronise
+        self._log(f"companion: {self.steps} steps, {on_samples} on arrival of samples")
         return self.phase
 
     def run_lockstep(self, *, stop: Callable[[], bool] = lambda: False,
@@ -641,6 +655,8 @@ class Companion:
 
 
 _PHASES = tuple(p.value for p in Phase)
+# the autopilot's per-step telemetry: a step is due when one of these arrives (run)
+_SAMPLE_IDS = frozenset((M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_HIGHRES_IMU))
 
 
 def _source(msg: Any) -> tuple[int, int]:

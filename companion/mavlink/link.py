@@ -507,6 +507,12 @@ class CompanionLink:
     def send(self, msg: Any) -> None:
         self.conn.send(msg)
 
+    def begin_cycle(self) -> None:
+        """Timing hooks only: the cycle starts now (the caller is about to read and decode
+        what arrived and pass it to :meth:`poll` as ``received``)."""
+        if self._timing is not None:
+            self._cycle_t0 = time.monotonic()
+
     def request_params(self, names: Sequence[str], now_s: float) -> None:
         """Start reading ``names`` (PARAM_REQUEST_READ, retried in :meth:`poll`)."""
         self._params = ParamFetch.start(names, retry_s=self.retry_s,
@@ -528,7 +534,7 @@ class CompanionLink:
         """Receive and decode what arrived, send what is due (heartbeat, retries).
         ``received``: messages the caller already read from the connection (lockstep, where
         the loop looks for the autopilot's tick first) instead of reading it here."""
-        if self._timing is not None:
+        if self._timing is not None and received is None:
             self._cycle_t0 = time.monotonic()
         if self._boot_s is None:
             self._boot_s = now_s
