@@ -222,10 +222,10 @@ class Plant:
 
     __slots__ = ("_airframe", "_actuators", "_ground_z_m", "_n", "_m", "_inv_m", "_j",
                  "_inv_j", "_gyro", "_clin", "_cquad", "_eff", "_wmin", "_wmax", "_tau_up",
-                 "_tau_down", "_deriv", "_yaw_arm", "_eff_cols", "_lag")
+                 "_tau_down", "_deriv", "_yaw_arm", "_eff_cols", "_lag", "_jit")
 
     def __init__(self, airframe: Airframe, actuators: ActuatorModel = "rotors",
-                 ground_z_m: float | None = None) -> None:
+                 ground_z_m: float | None = None, *, jit: bool = True) -> None:
         if actuators not in ("rotors", "ideal"):
             raise ConfigError(f"Plant: actuators = {actuators!r}: must be 'rotors' or 'ideal'")
         if ground_z_m is not None and (
@@ -260,6 +260,11 @@ class Plant:
         self._deriv = _make_derivative(self._clin, self._cquad, self._gyro)
         # Yaw-rate change per unit of normal specific force through the gear's friction arm.
         self._yaw_arm = m * GEAR_RADIUS_M / jz
+        # rotors mode: free flight through the compiled kernel (sitl_plant/physics_jit.py);
+        # jit=False keeps the Python path (the reference the kernel is tested against)
+        self._jit: tuple | None = None
+        if jit and actuators == "rotors":
+            self._jit = self._jit_setup()
 
     @property
     def airframe(self) -> Airframe:
@@ -344,6 +349,46 @@ class Plant:
         ``flat_step``, with the command and external inputs from :meth:`check_command` and
         :meth:`check_external` (inputs untouched). Returns ``(y, w, pending)``; ``w is w0`` in
         ``ideal`` mode."""
+        jit = self._jit
+        if jit is not None and 0.0 < dt_s < math.inf:
+            kern, par, eff, out, n = jit
+            c, aext = checked_ext
+            wcs = checked_cmd[1]
+            kern(np.array(y0 + w0 + wcs + list(c) + list(aext)), eff, par, float(dt_s), out)
+            if out[0] == 0.0:  # free flight (else contact, or non-finite: the Python path)
+                o = out.tolist()
+                im = self._inv_m
+                ix, iy, iz = self._inv_j
+                aex, aey, aez = aext
+                k = 14 + n
+                f2, tx2, ty2, tz2 = o[k + 8:k + 12]
+                u2 = (f2 * im, tx2 * ix + aex, ty2 * iy + aey, tz2 * iz + aez)
+                vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = o[4:14]
+                return (o[1:14], o[14:k],
+                        (False, (vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u2, c, f2,
+                                 (tx2, ty2, tz2), False)))
+        return self._flat_step_py(y0, w0, checked_cmd, checked_ext, dt_s)
+
+    def _jit_setup(self) -> tuple:
+        from sitl_plant import physics_jit as pj  # noqa: PLC0415 - numba only when stepped
+
+        par = np.empty(pj.N_PAR)
+        par[pj.P_INV_M] = self._inv_m
+        par[pj.P_IX:pj.P_IZ + 1] = self._inv_j
+        par[pj.P_CLX:pj.P_CLZ + 1] = self._clin
+        par[pj.P_CQX:pj.P_CQZ + 1] = self._cquad
+        par[pj.P_GX:pj.P_GZ + 1] = self._gyro
+        par[pj.P_WMIN], par[pj.P_WMAX] = self._wmin, self._wmax
+        par[pj.P_TAU_UP], par[pj.P_TAU_DN] = self._tau_up, self._tau_down
+        par[pj.P_GROUND_Z] = math.nan if self._ground_z_m is None else self._ground_z_m
+        eff = np.ascontiguousarray(self._eff.T)  # (n, 4)
+        out = np.empty(1 + 13 + self._n + 12)
+        return pj.kernel(), par, eff, out, self._n
+
+    def _flat_step_py(self, y0: list[float], w0: list[float], checked_cmd: tuple,
+                      checked_ext: tuple, dt_s: float) -> tuple[list[float], list[float],
+                                                                tuple]:
+        """:meth:`flat_step` in Python (contact steps, non-finite results, ``jit=False``)."""
         # Scalar Python floats throughout: numpy's per-call overhead dominates on 3-vectors.
         if not 0.0 < dt_s < math.inf:
             raise ValueError(f"Plant.step: dt_s must be > 0 and finite, got {dt_s!r}")
