@@ -9,10 +9,10 @@ that the log joins the plant's truth log on ``t_s``.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 
+from companion.fileio import AppendLog
 from companion.types import StateEstimate, TrajectoryPoint
 
 _AX = ("n", "e", "d")
@@ -32,32 +32,34 @@ _NAN3 = (float("nan"),) * 3
 
 class CsvRows:
     """Append-only CSV of float rows (``comment`` lines first, then the header), each row
-    written in one call and flushed, so that a reader sees whole rows only."""
+    handed to the file in one write (:class:`companion.fileio.AppendLog`: by a background
+    thread, so the caller's loop never waits on the disk), so that a reader sees whole rows
+    only."""
 
     def __init__(self, path: Path, columns: tuple[str, ...], comment: str = "") -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.columns = columns
-        self._fh: IO[str] | None = open(path, "w", encoding="ascii")  # noqa: SIM115
-        for line in comment.splitlines():
-            self._fh.write(f"# {line}\n")
-        self._fh.write(",".join(columns) + "\n")
-        self._fh.flush()
+        self._log: AppendLog | None = AppendLog(path)
+        head = "".join(f"# {line}\n" for line in comment.splitlines())
+        self._log.write((head + ",".join(columns) + "\n").encode("ascii"))
+        self._log.flush()
         self.rows = 0
 
     def write(self, values: tuple[float, ...] | list[float]) -> None:
-        if self._fh is None:
+        if self._log is None:
             return
         if len(values) != len(self.columns):
             raise ValueError(f"{self.path}: {len(values)} values for {len(self.columns)} columns")
-        self._fh.write(",".join(f"{float(v):.9g}" for v in values) + "\n")
-        self._fh.flush()
+        self._log.write((",".join(f"{float(v):.9g}" for v in values) + "\n").encode("ascii"))
+        self._log.flush()
         self.rows += 1
 
     def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+        """Write what is queued and close (the file is complete when this returns)."""
+        if self._log is not None:
+            log, self._log = self._log, None
+            log.close()
 
 
 def read_csv_rows(path: Path, columns: tuple[str, ...] | None = None

@@ -27,6 +27,7 @@ from types import ModuleType
 from typing import Any
 
 from companion.params import ConfigError
+from mavlink_bridge.sched import add_rt_arguments, apply_rt_priority, freeze_startup_objects
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import LinkImpairment, Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
@@ -225,6 +226,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop after S s (default: run until SIGINT/SIGTERM)")
     add_security_arguments(p, "checked on every link's input; frames are forwarded with "
                               "their signatures untouched")
+    add_rt_arguments(p)
     return p
 
 
@@ -295,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         router = Router(conns, dedup_window_s=args.dedup_window_ms * 1e-3,
                         unknown_target=args.unknown_target, clock=clock,
                         urls={s.name: s.url for s in specs})
+        sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing changed
     except (ConfigError, TransportError) as exc:
         for t in transports:
             t.close()
@@ -320,10 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     _log("mavlink-bridge: " + ", ".join(
         f"{s.name}={s.url}" + _bound(t) + ("" if s.impairment == LinkImpairment() else
                                            " (impaired)")
-        for s, t in zip(specs, transports, strict=True)) + "; " + describe_security(sec))
+        for s, t in zip(specs, transports, strict=True)) + "; " + describe_security(sec)
+        + "; " + sched)
     end = clock() + args.duration if args.duration is not None else float("inf")
     interval = args.stats_interval if args.stats_interval > 0 else float("inf")
     next_report = clock() + interval
+    freeze_startup_objects()
     try:
         while not stopping["flag"]:
             now = clock()

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as M
 
+from companion.fileio import AppendLog
 from companion.flightlog import CsvRows
 from companion.params import ConfigError
 from companion.types import ImuSample
@@ -34,6 +35,7 @@ from mavlink_bridge.cli import (
     security_from_args,
 )
 from mavlink_bridge.connection import MavConnection
+from mavlink_bridge.sched import add_rt_arguments, apply_rt_priority, freeze_startup_objects
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
@@ -46,11 +48,13 @@ PX4_HOME = (47.397742, 8.545594, 488.0)
 
 
 class TlogWriter:
-    """Telemetry log in MAVProxy's .tlog format, written as it goes (flushed every write
-    batch): readable by pymavlink's mavlogdump and MAVExplorer up to the moment of a crash."""
+    """Telemetry log in MAVProxy's .tlog format, written as it goes (each step's frames handed
+    to a background writer in one chunk: :class:`companion.fileio.AppendLog`): readable by
+    pymavlink's mavlogdump and MAVExplorer up to the moment of a crash, and the real-time
+    loop never waits on the disk."""
 
     def __init__(self, path: str, clock: Callable[[], float]) -> None:
-        self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._log = AppendLog(path)
         self._clock = clock
 
     def attach(self, conn: MavConnection) -> None:
@@ -76,13 +80,13 @@ class TlogWriter:
         conn.send, conn.send_to, conn.poll = _send, _send_to, _poll  # type: ignore[method-assign]
 
     def write(self, frame: bytes) -> None:
-        self._fh.write(struct.pack(">Q", round(self._clock() * 1e6) & (2**64 - 1)) + frame)
+        self._log.write(struct.pack(">Q", round(self._clock() * 1e6) & (2**64 - 1)) + frame)
 
     def flush(self) -> None:
-        self._fh.flush()
+        self._log.flush()
 
     def close(self) -> None:
-        self._fh.close()
+        self._log.close()
 
 
 @dataclass(frozen=True)
@@ -390,6 +394,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="the autopilot's PID cascade uses the scenario's [controller.pid] "
                         "gains (default: PX4's defaults)")
     add_security_arguments(p, "every link of the plant")
+    add_rt_arguments(p)
     return p
 
 
@@ -428,6 +433,11 @@ def main(argv: list[str] | None = None) -> int:
                             scenario_start_s=args.scenario_start, seed=args.seed,
                             tuned_pid=args.tuned_pid, signing=sec.signing,
                             allow_sources=sec.allow_sources)
+        try:
+            sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing open
+        except ConfigError:
+            proc.close()
+            raise
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
@@ -441,7 +451,8 @@ def main(argv: list[str] | None = None) -> int:
              + ", ".join(f"{s.name}={s.url}" for s in links)
              + (", lockstep" if args.lockstep else f", speed {args.speed:g}")
              + (f" with peer {args.lockstep_peer[0]}:{args.lockstep_peer[1]}"
-                if args.lockstep_peer else "") + "; " + describe_security(sec))
+                if args.lockstep_peer else "") + "; " + describe_security(sec) + "; " + sched)
+    freeze_startup_objects()
     try:
         proc.run(speed=args.speed, lockstep=args.lockstep, duration_s=args.duration,
                  stop=lambda: stopping["flag"])

@@ -1,0 +1,54 @@
+"""Real-time scheduling for the three processes (``--rt-priority``), opt-in.
+
+On Linux PX4 runs its work queues under SCHED_FIFO; here the plant, the bridge and the
+companion can do the same, so that a 250 Hz loop on a shared machine is not preempted by
+ordinary jobs (the loops block in ``select`` between steps, so a FIFO process does not starve
+the machine). Needs root or CAP_SYS_NICE; refused with a clear error otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+
+from companion.params import ConfigError
+
+RT_PRIORITY_MIN, RT_PRIORITY_MAX = 1, 99
+
+
+def add_rt_arguments(p: argparse.ArgumentParser) -> None:
+    """``--rt-priority N``: run under SCHED_FIFO at priority N (1–99; default: not)."""
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run under SCHED_FIFO at priority N (1-99), as PX4 does on Linux; "
+                        "needs root or CAP_SYS_NICE (default: normal scheduling)")
+
+
+def apply_rt_priority(priority: int | None) -> str:
+    """Switch this process to SCHED_FIFO at ``priority`` (None: nothing). Returns a short
+    description for the start-up log line. Raises ConfigError (out of range, not permitted,
+    not supported here) and changes nothing then."""
+    if priority is None:
+        return "normal scheduling"
+    if isinstance(priority, bool) or not RT_PRIORITY_MIN <= priority <= RT_PRIORITY_MAX:
+        raise ConfigError(f"--rt-priority = {priority!r}: must be an integer in "
+                          f"[{RT_PRIORITY_MIN}, {RT_PRIORITY_MAX}]")
+    if not hasattr(os, "sched_setscheduler"):
+        raise ConfigError("--rt-priority: SCHED_FIFO is not available on this system")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as exc:
+        raise ConfigError(f"--rt-priority {priority}: not permitted ({exc.strerror}); needs "
+                          "root or CAP_SYS_NICE") from None
+    except OSError as exc:
+        raise ConfigError(f"--rt-priority {priority}: {exc.strerror}") from None
+    return f"SCHED_FIFO priority {priority}"
+
+
+def freeze_startup_objects() -> None:
+    """Before a process's loop: collect, then move every object made during start-up (modules,
+    parsers, compiled code: most of the heap) out of the cyclic collector's reach, so that its
+    periodic full collections scan only what the loop allocates. A full collection over the
+    whole start-up heap otherwise pauses a 250 Hz loop for milliseconds."""
+    gc.collect()
+    gc.freeze()
