@@ -18,6 +18,13 @@ survive), following MAVLink's routing rules (https://mavlink.io/en/guide/routing
   mavlink-router's behaviour).
 * Nothing is ever sent back on the link a frame came from, and the router emits nothing of its
   own (no heartbeat): it is transparent.
+* Expiry (``peer_timeout_s``, default 10 s): a peer of a *listening* datagram link (udpin: its
+  clients are learned, not configured) that has sent no valid frame for that long is
+  forgotten — its routes, its per-source statistics in the link's connection, and its share
+  of the link's broadcasts (the transport keeps up to ``max_peers`` addresses it heard, dead
+  ones included; a GCS that reconnects from a new port would otherwise get every broadcast at
+  the old one too). A forgotten peer that speaks again is learned again. Checked once a
+  second in :meth:`step`; configured links (udpout, TCP, serial, memory) never expire.
 
 The target fields are looked up in pymavlink's field list of each message (every message with
 a ``target_system`` field, and ``target_component`` when present). The source ids and the
@@ -291,6 +298,7 @@ class RouterSnapshot:
     unknown_target: int
     links: tuple[LinkSnapshot, ...]
     routes: tuple[RouteSnapshot, ...]
+    expired_peers: int = 0  # learned peers forgotten after peer_timeout_s of silence
 
     def link(self, name: str) -> LinkSnapshot:
         """The snapshot of link ``name`` (KeyError if there is none)."""
@@ -308,6 +316,7 @@ class RouterSnapshot:
             "forwarded": self.forwarded,
             "duplicates": self.duplicates,
             "unknown_target": self.unknown_target,
+            "expired_peers": self.expired_peers,
             "links": {s.name: s.to_dict() for s in self.links},
             "routes": [
                 {"system_id": r.system_id, "component_id": r.component_id, "links": list(r.links)}
@@ -369,6 +378,7 @@ class Router:
         clock: Clock = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         urls: dict[str, str] | None = None,
+        peer_timeout_s: float | None = 10.0,
     ) -> None:
         self.links: list[RouterLink] = []
         for name, conn in links:
@@ -385,6 +395,11 @@ class Router:
             raise ConfigError(f"Router: dedup_window_s = {dedup_window_s!r} must be in [0, 2] s")
         if unknown_target not in ("flood", "drop"):
             raise ConfigError(f"Router: unknown_target = {unknown_target!r}: 'flood' or 'drop'")
+        if peer_timeout_s is not None and not (math.isfinite(peer_timeout_s)
+                                               and peer_timeout_s > 0.0):
+            raise ConfigError(f"Router: peer_timeout_s = {peer_timeout_s!r} must be > 0 s "
+                              f"(or None: never)")
+        self.peer_timeout_s = peer_timeout_s
         self.dedup_window_s = dedup_window_s
         self.unknown_target: UnknownTarget = unknown_target
         self._clock = clock
@@ -412,6 +427,19 @@ class Router:
             for link in self.links
         ]
         self._batch: list[list[tuple[Peer | None, bytes]]] | None = None  # during step()
+        # peer expiry (listening datagram links only: their peers are learned)
+        self._learns_peers = [
+            bool(getattr(getattr(link.transport, "inner", link.transport), "listen", False))
+            and link.transport.datagram
+            for link in self.links
+        ]
+        self._heard: dict[tuple[int, Peer], float] = {}  # (link, peer) -> last valid frame
+        self._expired: list[set[Peer]] = [set() for _ in self.links]  # still in transport.peers
+        # per link: the peers a broadcast goes to while some expired peer is still in the
+        # transport's list (None: all of them, transport.send)
+        self._bcast: list[tuple[Peer, ...] | None] = [None] * len(self.links)
+        self._next_expiry_s = self._start_s + 1.0
+        self.expired_peers = 0
         self.messages_in = 0
         self.forwarded = 0
         self.duplicates = 0
@@ -443,6 +471,11 @@ class Router:
         else:
             sysid, compid, msgid = raw[3], raw[4], raw[5]
         key = (sysid, compid)
+        if self._learns_peers[src]:
+            self._heard[(src, rx.peer)] = self._clock()  # the router's clock
+            if rx.peer in self._expired[src]:  # back after its expiry
+                self._expired[src].discard(rx.peer)
+                self._update_broadcast(src)
         sources = self._routes.get(key)
         peers = sources.get(src) if sources is not None else None
         if peers is None or rx.peer not in peers:
@@ -496,7 +529,14 @@ class Router:
             if i in sources:
                 continue
             batch = self._batch
-            if batch is not None and self._batchable[i]:
+            only = self._bcast[i]
+            if only is not None:  # some of the transport's peers expired: the live ones
+                if batch is not None and self._batchable[i]:
+                    batch[i].extend((peer, raw) for peer in only)
+                else:
+                    for peer in only:
+                        out.transport.send_to(raw, peer)
+            elif batch is not None and self._batchable[i]:
                 batch[i].append((None, raw))
             else:
                 out.transport.send(raw)
@@ -542,7 +582,52 @@ class Router:
         sources.setdefault(src, {})[peer] = None
         if key[0] != 0:
             self._systems.setdefault(key[0], {}).setdefault(src, {})[peer] = None
+        if self._expired[src]:
+            self._update_broadcast(src)  # a new peer: broadcasts reach it too
         return sources
+
+    # -- expiry of learned peers -------------------------------------------------------------
+    def expire_peers(self, now_s: float | None = None) -> int:
+        """Forget the peers of listening datagram links silent for ``peer_timeout_s``
+        (routes, per-source statistics, broadcasts); return how many (see module docstring).
+        Called by :meth:`step` once a second."""
+        if self.peer_timeout_s is None or not self._heard:
+            return 0
+        now = self._clock() if now_s is None else now_s
+        horizon = now - self.peer_timeout_s
+        stale = [k for k, t in self._heard.items() if t < horizon]
+        for i, peer in stale:
+            del self._heard[(i, peer)]
+            self._expired[i].add(peer)
+            self._forget(i, peer)
+        for i in sorted({i for i, _ in stale}):
+            self._update_broadcast(i)
+        self.expired_peers += len(stale)
+        return len(stale)
+
+    def _forget(self, i: int, peer: Peer) -> None:
+        for table in (self._routes, self._systems):
+            for k in list(table):
+                where = table[k]
+                peers = where.get(i)
+                if peers is None or peer not in peers:
+                    continue
+                del peers[peer]
+                if not peers:
+                    del where[i]
+                if not where:
+                    del table[k]
+                    if table is self._routes:
+                        self._frames_from.pop(k, None)
+        sources = self.links[i].connection.stats.sources
+        for k in [k for k in sources if k[0] == peer]:
+            del sources[k]
+
+    def _update_broadcast(self, i: int) -> None:
+        expired = self._expired[i]
+        current = self.links[i].transport.peers
+        expired.intersection_update(current)  # the transport forgot the others (bounded)
+        self._bcast[i] = tuple(p for p in current if p not in expired) if expired else None
 
     def _expire_seen(self, horizon_s: float) -> None:
         order, seen = self._seen_order, self._seen
@@ -586,6 +671,9 @@ class Router:
             ready.update(fd_link[fd] for fd in readable)
         elif wait > 0.0:
             self._sleep(wait)  # memory links only: nothing to select on
+        if self.peer_timeout_s is not None and now >= self._next_expiry_s:
+            self._next_expiry_s = now + 1.0
+            self.expire_peers(now)
         n = 0
         # what one step routes to a link goes out together (write_batches: one datagram of
         # several frames per destination rather than a send system call per frame)
@@ -667,6 +755,7 @@ class Router:
         return RouterSnapshot(
             now, now - self._start_s, interval, self.messages_in, self.forwarded,
             self.duplicates, self.unknown_target_count, tuple(links), self.routes,
+            self.expired_peers,
         )
 
     def close(self) -> None:

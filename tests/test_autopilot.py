@@ -380,6 +380,8 @@ def test_offboard_attitude_hover_thrust_and_motor_target(hover: Flight):
 
 
 def test_offboard_loss_falls_back_to_hold(hover: Flight):
+    """Default COM_OBL_RC_ACT 0 (Position, no RC → NAV_RCL_ACT): Hold for COM_FAIL_ACT_T first
+    (the Land after it: tests/test_failsafe_hold.py)."""
     f = hover
     _go_offboard(f, PositionTarget(pos_ned_m=(1.0, 0.0, -2.5)))
     f.run(3.0)
@@ -405,10 +407,16 @@ def test_geofence_breach_returns_home(hover: Flight):
     res = f.cmd("reposition", lat, lon)  # the target itself is outside: refused
     assert res.result == RESULT_DENIED and f.st.mode is FlightMode.AUTO_LOITER
     _go_offboard(f, PositionTarget(pos_ned_m=(10.0, 0.0, -2.5)))
-    assert f.run(8.0, until=lambda f: f.st.mode is FlightMode.AUTO_RTL)
+    assert f.run(14.0, until=lambda f: f.st.mode is FlightMode.AUTO_RTL)
     f.stream = None
-    assert 4.5 < f.pos[0] < 6.5
-    assert ("geofence", "return") in [(e.kind, e.action) for _, e in f.of(Failsafe)]
+    # COM_FAIL_ACT_T: Hold (at the braking point) for 5 s, then Return.
+    (t_hold, hold), (t_rtl, rtl) = f.of(ModeChanged)[-2:]
+    assert (hold.old, hold.new, rtl.new) == (FlightMode.OFFBOARD, FlightMode.AUTO_LOITER,
+                                            FlightMode.AUTO_RTL)
+    assert t_rtl - t_hold == pytest.approx(f.ap.params.fail_act_t_s, abs=0.005)
+    assert f.pos[0] > 5.0  # it breached, braked beyond the fence and held there
+    assert [(e.kind, e.action) for _, e in f.of(Failsafe)] == [("geofence", "hold"),
+                                                              ("geofence", "return")]
     assert any(t.startswith("Geofence breached") for t in f.texts())
     assert f.run(40.0, until=lambda f: not f.st.armed)
     assert np.linalg.norm(f.pos[:2]) < 0.5
@@ -478,7 +486,7 @@ def test_free_fall_impact_is_a_crash(hover: Flight):
     assert any("impact" in t for t in f.texts())
 
 
-def test_low_battery_warns_then_returns_then_lands(hover: Flight):
+def test_low_battery_warns_then_holds_then_lands(hover: Flight):
     f = hover
     # 12 mAh left of 40 (hover draws ≈ 10 A): low, critical (RTL) and emergency (land) follow.
     f.ap = dataclasses.replace(f.ap, params=dataclasses.replace(
@@ -487,10 +495,14 @@ def test_low_battery_warns_then_returns_then_lands(hover: Flight):
     tel = f.ap.telemetry(f.st)
     assert 14.0 < tel.battery_voltage_v < 16.5 and 5.0 < tel.battery_current_a < 20.0
     assert f.run(15.0, until=lambda f: f.st.mode is FlightMode.AUTO_LAND)
-    kinds = [e.kind for _, e in f.of(Failsafe)]
-    assert kinds == ["battery_low", "battery_critical", "battery_emergency"]
+    # COM_FAIL_ACT_T (PX4 v1.14): the critical level's Return starts a 5 s Hold; the emergency
+    # level arriving during it keeps the deadline and makes the action the worse one, Land.
+    fs = [(t, e.kind, e.action) for t, e in f.of(Failsafe)]
+    assert [x[1:] for x in fs] == [("battery_low", "warning"), ("battery_critical", "hold"),
+                                   ("battery_emergency", "hold"), ("battery_emergency", "land")]
+    assert fs[3][0] - fs[1][0] == pytest.approx(f.ap.params.fail_act_t_s, abs=0.005)
     modes = [e.new for _, e in f.of(ModeChanged)]
-    assert modes == [FlightMode.AUTO_RTL, FlightMode.AUTO_LAND]
+    assert modes == [FlightMode.AUTO_LAND]  # the Hold is the mode it was in already
     assert f.ap.telemetry(f.st).battery_remaining < 0.05
 
 

@@ -24,7 +24,7 @@ from companion.flightlog import read_csv_rows, read_flight_log
 
 BIN = Path(sys.executable).parent
 FENCE_M = 15.0  # GF_MAX_HOR_DIST set for the flight
-MAIN_AUTO, SUB_LAND, MAIN_OFFBOARD = 4, 6, 6
+MAIN_AUTO, SUB_LAND, SUB_LOITER, MAIN_OFFBOARD = 4, 6, 3, 6
 ARMED = 128
 
 
@@ -59,6 +59,7 @@ class Gcs:
         self.modes: list[tuple[int, int, bool]] = []  # (main, sub, armed) as they change
         self.time_s = 0.0  # the autopilot's time (last time_boot_ms seen)
         self.texts: list[str] = []
+        self.mode_times: list[float] = []  # autopilot time of each entry of ``modes``
 
     def pump(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -74,6 +75,7 @@ class Gcs:
                         bool(msg.base_mode & ARMED))
                 if not self.modes or self.modes[-1] != mode:
                     self.modes.append(mode)
+                    self.mode_times.append(self.time_s)
             elif t == "STATUSTEXT":
                 self.texts.append(msg.text)
 
@@ -108,8 +110,8 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
     try:
         gcs = Gcs(ports[1])
         gcs.m.wait_heartbeat(timeout=30)
-        # PX4's default COM_OBL_RC_ACT is 0 (Position → Hold here, no RC): land instead
-        gcs.set_param("COM_OBL_RC_ACT", 4, True)
+        # the defaults: COM_OBL_RC_ACT 0 (Position; no RC → NAV_RCL_ACT 3, Land) after
+        # COM_FAIL_ACT_T = 5 s in Hold
         gcs.set_param("GF_MAX_HOR_DIST", FENCE_M, False)
         c1 = start_logged([*comp_argv, "--log", str(tmp_path / "c1.csv")], tmp_path / "c1.log")
         procs.append(c1)
@@ -118,7 +120,7 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
         os.killpg(c1.pid, signal.SIGKILL)
         c1.wait()
         killed = time.monotonic()
-        # failsafe: offboard lost → LAND → landed → disarmed (in simulation time)
+        # failsafe: offboard lost → Hold (5 s) → LAND → landed → disarmed (simulation time)
         while not (gcs.modes and gcs.modes[-1][2] is False and any(
                 m[:2] == (MAIN_AUTO, SUB_LAND) for m in gcs.modes)):
             assert time.monotonic() - killed < 30, (gcs.modes, gcs.texts)
@@ -127,8 +129,15 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
         wall_to_disarm = time.monotonic() - killed
         seq = [m[:2] for m in gcs.modes]
         assert (MAIN_OFFBOARD, 0) in seq
-        assert seq.index((MAIN_AUTO, SUB_LAND)) > seq.index((MAIN_OFFBOARD, 0))
+        # (modes repeat with the armed flag: the last OFFBOARD entry, the first LAND one)
+        i_ob = len(seq) - 1 - seq[::-1].index((MAIN_OFFBOARD, 0))
+        i_land = seq.index((MAIN_AUTO, SUB_LAND))
+        assert i_land == i_ob + 2 and seq[i_ob + 1] == (MAIN_AUTO, SUB_LOITER), seq
+        # HEARTBEAT at 1 Hz on the GCS link: each mode's first heartbeat is < 1 s late
+        t_hold, t_land = gcs.mode_times[i_ob + 1], gcs.mode_times[i_land]
+        assert 4.0 < t_land - t_hold < 6.0, (t_hold, t_land)
         assert any("offboard lost" in t for t in gcs.texts), gcs.texts
+        assert "Failsafe activated: entering Hold for 5 seconds" in gcs.texts, gcs.texts
         plog = (tmp_path / "plant.log").read_text()
         assert "did not answer within 1 s" in plog
         # a restarted companion is waited for again and flies again
@@ -175,7 +184,8 @@ def test_companion_sigkilled_failsafe_lands_restart_flies_and_logs_survive_kill9
     for name in ("c1.csv", "c2.csv"):
         phases, rows = read_flight_log(tmp_path / name)
         assert rows.shape[0] > 500 and (rows[:, 1] == phases.index("fly")).any()
-    print(f"\nfailsafe: stall at t = {t_stall:.2f} s, disarmed at t = {t_disarmed:.1f} s "
+    print(f"\nfailsafe: stall at t = {t_stall:.2f} s, Hold seen at {t_hold:.1f} s, Land at "
+          f"{t_land:.1f} s, disarmed at t = {t_disarmed:.1f} s "
           f"({wall_to_disarm:.1f} s wall after the kill); max tilt {tilt.max():.2f} rad, "
           f"last metre {tilt[low].max():.3f} rad; landed {hor[-1]:.2f} m from home "
           f"(max {hor.max():.2f} m); truth {len(t)} rows, tlog {n} frames; modes {seq}")

@@ -216,6 +216,7 @@ def _setpoint_case(msg, sender: str) -> None:
     link = r.link("onboard" if sender == "companion" else "gcs")
     rejected0, t = link.stats["rejected"], r.proc.time_s
     n_text = len(r.companion_inbox)
+    suppressed0 = r.server.texts.suppressed
     conn.send(msg)
     TALLY.inputs["plant"] += 1
     stepped(r, "plant", 1)
@@ -228,7 +229,9 @@ def _setpoint_case(msg, sender: str) -> None:
         assert not accepted, f"{why}: {msg}"
         assert link.stats["rejected"] == rejected0 + 1
         texts = [m.text for m in of(r.companion_inbox[n_text:], "STATUSTEXT")]
-        assert any("setpoint rejected" in x for x in texts), texts
+        # said, or held back by the STATUSTEXT rate limit and counted for a later report
+        assert any("setpoint rejected" in x for x in texts) or \
+            r.server.texts.suppressed > suppressed0, texts
     # whatever it was, return to a hold before the next case
     for _ in range(3):
         conn.send(r.hold_setpoint())
@@ -405,6 +408,7 @@ def _param_case(index: int, value: float, type_ok: bool) -> None:
     old = table.value(e.index)
     mav_type = e.mav_type if type_ok else (9 if e.mav_type == 6 else 6)
     n0 = len(r.inbox)
+    suppressed0 = r.server.texts.suppressed
     if e.spec.is_int and type_ok:
         # an INT32 parameter carries its int bits; send what the float would truncate to
         v = int(value) if math.isfinite(value) and abs(value) < 2**31 else 2**31 - 1
@@ -425,7 +429,7 @@ def _param_case(index: int, value: float, type_ok: bool) -> None:
             TALLY.invalid_executed["plant"] += 1
         assert new == old, (e.name, v, old, new)
         assert of(got, "PARAM_ERROR"), (e.name, v)
-        assert of(got, "STATUSTEXT")
+        assert of(got, "STATUSTEXT") or r.server.texts.suppressed > suppressed0  # rate limit
         assert [m.param_value for m in of(got, "PARAM_VALUE")]  # the unchanged value again
     else:
         # put it back: a valid random value may disable the vehicle for the next cases

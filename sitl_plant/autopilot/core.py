@@ -50,7 +50,16 @@ Behaviour (PX4 v1.14 where PX4 defines it; numbers are parameters):
   vehicle's thrust range), :class:`MotorTarget` (``ω_i = ω_min + c_i (ω_max − ω_min)``, in the
   airframe's rotor order, flown only in OFFBOARD). OFFBOARD is refused unless the last setpoint
   is younger than COM_OF_LOSS_T (PX4's offboardCheck); none for COM_OF_LOSS_T while in
-  OFFBOARD → COM_OBL_RC_ACT.
+  OFFBOARD → COM_OBL_RC_ACT. Its manual-mode values (0 Position, default; 1, 2) need RC,
+  which is never there: as PX4 since PR #26289 the manual-control-loss failsafe NAV_RCL_ACT
+  takes over (default here 3 Land): Hold for COM_FAIL_ACT_T (5 s), then Land.
+* Failsafe delay COM_FAIL_ACT_T (PX4 v1.14 ``FailsafeBase``): a failsafe whose action is Return
+  or Land (manual-control loss, GF_ACTION 3/5, battery) switches to Hold first and acts when
+  the delay has passed; a mode command in the meantime is a user takeover (the pending
+  action is dropped); disarming drops it; a second failsafe during the delay keeps the
+  deadline and the worse action; once in a failsafe's Return/Land, later ones act at once.
+  Not delayed: warnings, Hold, Disarm/Terminate, and COM_OBL_RC_ACT 3/4/5 (PX4's mode fallback
+  allows immediate takeover, so it has no delay).
 * Failsafes: offboard loss; geofence (GF_MAX_HOR_DIST, GF_MAX_VER_DIST, fence polygons and
   circles) → GF_ACTION on the breach; battery low / critical / emergency → COM_LOW_BAT_ACT;
   crash (|roll| > FD_FAIL_R or |pitch| > FD_FAIL_P for FD_FAIL_R_TTRI, or an impact: the
@@ -494,6 +503,10 @@ class AutopilotState:
     home_ned_m: Vec3 = ZERO3
     home_set: bool = False
     fs_offboard: bool = False  # offboard-loss failsafe taken
+    fs_pending_mode: FlightMode | None = None  # COM_FAIL_ACT_T: action after the Hold
+    fs_pending_kind: str = ""  # the failsafe that set it (Failsafe.kind)
+    fs_action_at_s: float = NAN  # when the pending action is taken
+    fs_acting: bool = False  # the current mode is a failsafe's Return/Land (no more delays)
     fs_fence: bool = False  # outside the fence (breach reported)
     bat_level: int = 0  # battery warning level reported
     crashed: bool = False
@@ -942,6 +955,8 @@ class Autopilot:
 
     def _do_disarm(self, w: _Work, t: float, reason: str, text: str) -> None:
         w.armed = False
+        w.fs_pending_mode, w.fs_pending_kind, w.fs_action_at_s = None, "", NAN
+        w.fs_acting = False
         w.landed = True
         w.land_cand_s = NAN
         w.landed_since_s = t
@@ -980,25 +995,36 @@ class Autopilot:
             text = "Dangerous battery level!" + (" Landing immediately" if mode else " Land now")
             sev = SEV_EMERGENCY
         w.events.append(StatusText(sev, text))
-        w.events.append(Failsafe(kind, _ACTION_NAMES[mode]))
         if mode is not None and w.mode is not mode and w.mode is not FlightMode.AUTO_LAND:
-            self._switch_mode(w, mode, t)
+            self._failsafe_action(w, t, kind, mode, delayed=True)
+        else:
+            w.events.append(Failsafe(kind, _ACTION_NAMES[mode]))
 
     def _failsafes(self, w: _Work, t: float) -> None:
         p = self.params
+        # A delayed action (COM_FAIL_ACT_T) whose Hold is over.
+        if w.fs_pending_mode is not None and t >= w.fs_action_at_s:
+            mode, kind = w.fs_pending_mode, w.fs_pending_kind
+            w.events.append(StatusText(SEV_WARNING, f"Failsafe: {_CAUSE_TEXT.get(kind, kind)}, "
+                                                    f"switching to {_MODE_NAMES[mode]}"))
+            w.events.append(Failsafe(kind, _ACTION_NAMES[mode]))
+            self._switch_mode(w, mode, t)
+            w.fs_acting = True
         # Offboard loss.
         if w.mode is FlightMode.OFFBOARD and t - w.ob_last_s > p.of_loss_t_s:
             w.fs_offboard = True
-            mode = _OBL_ACTION.get(p.obl_rc_act, FlightMode.AUTO_LOITER)
+            act = p.obl_rc_act
+            if act in _OBL_NEEDS_RC:
+                # Position/Altitude/Stabilized need RC; there is none: manual-control loss.
+                mode, delayed = _RCL_ACTION.get(p.rcl_act, FlightMode.AUTO_LOITER), True
+            else:
+                mode, delayed = _OBL_ACTION.get(act, FlightMode.AUTO_LOITER), False
             if mode is None:
                 w.events.append(StatusText(SEV_CRITICAL, "Offboard lost: disarming"))
                 w.events.append(Failsafe("offboard_loss", "disarm"))
                 self._do_disarm(w, t, "failsafe", "Disarmed: offboard lost")
                 return
-            w.events.append(StatusText(SEV_WARNING, f"Failsafe: offboard lost, switching to "
-                                                    f"{_MODE_NAMES[mode]}"))
-            w.events.append(Failsafe("offboard_loss", _ACTION_NAMES[mode]))
-            self._switch_mode(w, mode, t)
+            self._failsafe_action(w, t, "offboard_loss", mode, delayed)
         # Geofence.
         if w.landed:
             return
@@ -1020,9 +1046,43 @@ class Autopilot:
             self._do_disarm(w, t, "failsafe", "Disarmed: geofence termination")
             return
         mode = _GF_ACTION.get(act)
-        w.events.append(Failsafe("geofence", _ACTION_NAMES[mode]))
         if mode is not None and w.mode is not mode and w.mode is not FlightMode.AUTO_LAND:
+            self._failsafe_action(w, t, "geofence", mode, delayed=True)
+        else:
+            w.events.append(Failsafe("geofence", _ACTION_NAMES[mode]))
+
+    def _failsafe_action(self, w: _Work, t: float, kind: str, mode: FlightMode,
+                         delayed: bool) -> None:
+        """Take failsafe ``mode`` (Hold, Return or Land) for ``kind``; with ``delayed`` a
+        Return/Land is preceded by Hold for COM_FAIL_ACT_T (PX4: only if > 0.1 s, and not
+        when already in a failsafe's Return/Land)."""
+        delay = self.params.fail_act_t_s
+        cause = _CAUSE_TEXT.get(kind, kind)
+        name = _MODE_NAMES[mode]
+        if w.fs_pending_mode is not None:
+            # Already holding for another failsafe: keep its deadline, take the worse action.
+            if _SEVERITY[mode] > _SEVERITY[w.fs_pending_mode]:
+                w.fs_pending_mode, w.fs_pending_kind = mode, kind
+            w.events.append(StatusText(SEV_WARNING, f"{cause}: switching to "
+                                       f"{_MODE_NAMES[w.fs_pending_mode]} in "
+                                       f"{max(w.fs_action_at_s - t, 0.0):.0f} seconds"))
+            w.events.append(Failsafe(kind, "hold"))
+            return
+        if (delayed and mode is not FlightMode.AUTO_LOITER and delay > _FAIL_ACT_T_MIN_S
+                and not w.fs_acting):
+            w.events.append(StatusText(SEV_CRITICAL, f"Failsafe activated: entering Hold for "
+                                                     f"{delay:.0f} seconds"))
+            w.events.append(StatusText(SEV_WARNING, f"{cause}: switching to {name} in "
+                                                    f"{delay:.0f} seconds"))
+            w.events.append(Failsafe(kind, "hold"))
+            self._switch_mode(w, FlightMode.AUTO_LOITER, t)
+            w.fs_pending_mode, w.fs_pending_kind, w.fs_action_at_s = mode, kind, t + delay
+            return
+        w.events.append(StatusText(SEV_WARNING, f"Failsafe: {cause}, switching to {name}"))
+        w.events.append(Failsafe(kind, _ACTION_NAMES[mode]))
+        if w.mode is not mode:
             self._switch_mode(w, mode, t)
+        w.fs_acting = mode is not FlightMode.AUTO_LOITER
 
     # -- navigator ----------------------------------------------------------------------------
 
@@ -1030,6 +1090,9 @@ class Autopilot:
                      goal: Vec3 | None = None) -> None:
         """Enter ``mode`` (setpoints restart from the estimate); emits ModeChanged."""
         old = w.mode
+        # Any mode change ends a failsafe's Hold delay (a command: user takeover, as PX4).
+        w.fs_pending_mode, w.fs_pending_kind, w.fs_action_at_s = None, "", NAN
+        w.fs_acting = False
         if old is FlightMode.AUTO_MISSION and mode is not old and w.mission_state == MISSION_ACTIVE:
             self._set_progress(w, w.mission_seq, MISSION_PAUSED)
         w.mode = mode
@@ -1649,8 +1712,8 @@ class Autopilot:
         if not mode.implemented:
             return self._refuse(state, RESULT_DENIED,
                                 f"Switching to {name} is not supported (no RC input)")
-        if mode is state.mode and not (mode is FlightMode.AUTO_MISSION
-                                       and state.mission_state != MISSION_ACTIVE):
+        if mode is state.mode and state.fs_pending_mode is None and not (
+                mode is FlightMode.AUTO_MISSION and state.mission_state != MISSION_ACTIVE):
             return state, CommandResult(RESULT_ACCEPTED, "already in this mode")
         if mode is FlightMode.OFFBOARD:
             if not self._offboard_fresh(state, t_s):
@@ -1881,11 +1944,24 @@ _ACTION_NAMES: dict[FlightMode | None, str] = {
     None: "warning", FlightMode.AUTO_LOITER: "hold", FlightMode.AUTO_RTL: "return",
     FlightMode.AUTO_LAND: "land",
 }
-# COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized need RC → Hold here; 3 Return, 4 Land,
-# 5 Hold, 6 Terminate and 7 Disarm (None) disarm.
+# COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized need RC (none here → NAV_RCL_ACT);
+# 3 Return, 4 Land, 5 Hold; 6 Terminate and 7 Disarm (None) disarm.
+_OBL_NEEDS_RC = (0, 1, 2)
 _OBL_ACTION: dict[int, FlightMode | None] = {
-    0: FlightMode.AUTO_LOITER, 1: FlightMode.AUTO_LOITER, 2: FlightMode.AUTO_LOITER,
     3: FlightMode.AUTO_RTL, 4: FlightMode.AUTO_LAND, 5: FlightMode.AUTO_LOITER, 6: None, 7: None,
+}
+# NAV_RCL_ACT: 0 Disabled (stays in Position without sticks: holds), 1 Hold, 2 Return, 3 Land,
+# 5 Terminate and 6 Disarm (None).
+_RCL_ACTION: dict[int, FlightMode | None] = {
+    0: FlightMode.AUTO_LOITER, 1: FlightMode.AUTO_LOITER, 2: FlightMode.AUTO_RTL,
+    3: FlightMode.AUTO_LAND, 4: FlightMode.AUTO_LOITER, 5: None, 6: None,
+}
+# PX4 FailsafeBase: COM_FAIL_ACT_T at or below 0.1 s means no Hold delay.
+_FAIL_ACT_T_MIN_S = 0.1
+_SEVERITY = {FlightMode.AUTO_LOITER: 1, FlightMode.AUTO_RTL: 2, FlightMode.AUTO_LAND: 3}
+_CAUSE_TEXT = {
+    "offboard_loss": "offboard lost", "geofence": "geofence breached",
+    "battery_critical": "critical battery", "battery_emergency": "emergency battery",
 }
 # GF_ACTION: 1 Warning (None), 2 Hold, 3 Return, 5 Land (0 None and 4 Terminate handled apart).
 _GF_ACTION: dict[int, FlightMode | None] = {

@@ -50,7 +50,18 @@ class AutopilotParams(ParamGroup):
     sensor ids). Where PX4 gives no upper bound one is chosen (marked *ours*). Enums:
 
     * COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized (Manual before v1.14), 3 Return,
-      4 Land, 5 Hold, 6 Terminate, 7 Disarm.
+      4 Land, 5 Hold, 6 Terminate, 7 Disarm. 0–2 need RC, which the emulation never has:
+      as PX4 since PR #26289 (backported, #26391) the manual-control-loss failsafe
+      NAV_RCL_ACT takes over, after COM_FAIL_ACT_T in Hold. 3–5 act at once (PX4's
+      offboard mode fallback allows immediate user takeover, so no delay).
+    * COM_FAIL_ACT_T: PX4 v1.14's failsafe delay (s): a failsafe whose action is Return or
+      Land enters Hold first and acts after the delay, unless a mode command takes over
+      (cancels it). Applies to the manual-control loss above, GF_ACTION 3/5 and the battery
+      failsafe; not to Warning, Hold, Disarm, Terminate.
+    * NAV_RCL_ACT: 0 Disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm. Default
+      **3 Land, not PX4's 2 Return** (ours): the defaults then give offboard loss →
+      Hold COM_FAIL_ACT_T → Land where it is; Return would climb to RTL_RETURN_ALT (30 m)
+      next to the structure being cleaned and cross it on the way home.
     * NAV_DLL_ACT: 0 Disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm.
     * COM_LOW_BAT_ACT: 0 Warning, 2 Land, 3 Return at critical / Land at emergency level.
     * GF_ACTION: 0 None, 1 Warning, 2 Hold, 3 Return, 4 Terminate, 5 Land.
@@ -88,6 +99,11 @@ class AutopilotParams(ParamGroup):
     obl_rc_act: int = param("COM_OBL_RC_ACT", 0, 0, 7, "",
                             "offboard-loss action (0 Position … 5 Hold, see class doc)",
                             is_int=True)
+    fail_act_t_s: float = param("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s",
+                                "Hold this long before a failsafe's Return/Land; ≤ 0.1 = at once")
+    rcl_act: int = param("NAV_RCL_ACT", 3, 0, 6, "",
+                         "manual-control-loss action (0 Disabled, 1 Hold, 2 Return, 3 Land, "
+                         "5 Terminate, 6 Disarm); PX4 default 2, ours 3", is_int=True)
     dl_loss_t_s: int = param("COM_DL_LOSS_T", 10, 5, 300, "s",
                              "GCS link-loss timeout before NAV_DLL_ACT", is_int=True)
     dll_act: int = param("NAV_DLL_ACT", 0, 0, 6, "",

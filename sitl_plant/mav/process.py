@@ -219,8 +219,8 @@ class PlantProcess:
         for m in self.pending:
             if isinstance(m, ImuSample):
                 srv.imu = m
-        if self.truth is not None:
-            self.truth.write(truth_row(t, self.sim, srv.state.q_sp_wxyz))
+        # the truth at t, written once the tick is out (formatting overlaps the peer's step)
+        row = truth_row(t, self.sim, srv.state.q_sp_wxyz) if self.truth is not None else None
         self.pending = self.sim.advance(cmd, self.every)
         # one datagram per link for the step's telemetry and tick (on loopback every send
         # wakes the receiver: the largest cost of a lockstep chain)
@@ -234,6 +234,8 @@ class PlantProcess:
         finally:
             for link in srv.links:
                 link.conn.flush()
+        if row is not None:
+            self.truth.write(row)
         if self.tlog is not None:
             self.tlog.flush()
 

@@ -47,6 +47,122 @@ def _nan(x: float) -> bool:
     return not math.isfinite(x)
 
 
+STATUSTEXT_LEN = 50  # one STATUSTEXT chunk
+_NO_DIGITS = str.maketrans("", "", "0123456789")
+
+
+@dataclass
+class _TextBucket:
+    tokens: float
+    t_s: float
+    suppressed: int = 0
+    last: tuple[int, str] = (0, "")  # the latest suppressed (severity, text)
+
+
+class StatusTextLimiter:
+    """Rate limit for STATUSTEXT, so a flood of bad input cannot become a flood of text.
+
+    PX4 queues mavlink_log messages in a short uORB queue and drops what overflows it; here a
+    token bucket per *text family* (the text without its digits, first 32 characters:
+    "thrust_norm = 1.5" and "= 1.7" are one family) lets ``burst`` through, then
+    ``rate_hz``; a shared bucket (``total_burst``, ``total_rate_hz``) caps all families
+    together. Nothing disappears
+    silently: a family's suppressed count goes out with its latest text as
+    "<text> (N suppressed)" as soon as the buckets allow (:meth:`flush`, every step): each
+    text sent stands for itself and N others not sent (texts + counts = texts offered).
+    At most ``max_families`` families are tracked (idle ones are forgotten first; beyond
+    that, new texts share one overflow family). Times are the plant's clock (s).
+    """
+
+    def __init__(self, burst: int = 5, rate_hz: float = 1.0, total_burst: int = 20,
+                 total_rate_hz: float = 10.0, max_families: int = 256) -> None:
+        if burst < 1 or rate_hz <= 0.0 or total_burst < 1 or total_rate_hz <= 0.0:
+            raise ValueError("StatusTextLimiter: bursts must be ≥ 1 and rates > 0")
+        self.burst, self.rate_hz = float(burst), float(rate_hz)
+        self.total_burst, self.total_rate_hz = float(total_burst), float(total_rate_hz)
+        self.max_families = max_families
+        self._fam: dict[str, _TextBucket] = {}
+        self._total = _TextBucket(self.total_burst, -math.inf)
+        self._pending: set[str] = set()  # families with a suppressed count to report
+        self.sent = 0
+        self.suppressed = 0  # texts held back (a report later sends or counts each)
+
+    @staticmethod
+    def family(text: str) -> str:
+        """Digits dropped, first 32 characters (callers cut texts to 50: a longer number
+        must not make a new family). str.translate: ~0.3 µs, a regex ~5 µs."""
+        return text.translate(_NO_DIGITS)[:32]
+
+    def _refill(self, b: _TextBucket, now_s: float, cap: float, rate: float) -> None:
+        if now_s > b.t_s:
+            b.tokens = cap if b.t_s == -math.inf else min(cap, b.tokens + (now_s - b.t_s) * rate)
+            b.t_s = now_s
+
+    def _bucket(self, key: str, now_s: float) -> tuple[str, _TextBucket]:
+        b = self._fam.get(key)
+        if b is not None:
+            return key, b
+        if len(self._fam) >= self.max_families:
+            for k, old in list(self._fam.items()):  # forget families that are idle and full
+                self._refill(old, now_s, self.burst, self.rate_hz)
+                if old.suppressed == 0 and old.tokens >= self.burst:
+                    del self._fam[k]
+            if len(self._fam) >= self.max_families:
+                key = "\x00overflow"
+                b = self._fam.get(key)
+                if b is not None:
+                    return key, b
+        b = self._fam[key] = _TextBucket(self.burst, now_s)
+        return key, b
+
+    def offer(self, severity: int, text: str, now_s: float) -> list[tuple[int, str]]:
+        """The (severity, text) pairs to send now for this text: itself, or nothing."""
+        key, b = self._bucket(self.family(text), now_s)
+        self._refill(b, now_s, self.burst, self.rate_hz)
+        self._refill(self._total, now_s, self.total_burst, self.total_rate_hz)
+        if b.tokens >= 1.0 and self._total.tokens >= 1.0:
+            b.tokens -= 1.0
+            self._total.tokens -= 1.0
+            self.sent += 1
+            if b.suppressed:  # say what was held back, with this one
+                return [(severity, self._with_count(text, b, key))]
+            return [(severity, text)]
+        b.suppressed += 1
+        b.last = (severity, text)
+        self.suppressed += 1
+        self._pending.add(key)
+        return []
+
+    def flush(self, now_s: float) -> list[tuple[int, str]]:
+        """Reports of suppressed texts whose buckets have refilled (cheap when none)."""
+        if not self._pending:
+            return []
+        out = []
+        self._refill(self._total, now_s, self.total_burst, self.total_rate_hz)
+        for key in sorted(self._pending):  # sorted: deterministic order
+            b = self._fam.get(key)
+            if b is None or b.suppressed == 0:
+                self._pending.discard(key)
+                continue
+            self._refill(b, now_s, self.burst, self.rate_hz)
+            if b.tokens < 1.0 or self._total.tokens < 1.0:
+                continue
+            b.tokens -= 1.0
+            self._total.tokens -= 1.0
+            self.sent += 1
+            b.suppressed -= 1  # the latest one goes out now, late: it stands for itself
+            out.append((b.last[0], self._with_count(b.last[1], b, key)))
+        return out
+
+    def _with_count(self, text: str, b: _TextBucket, key: str) -> str:
+        n, b.suppressed = b.suppressed, 0
+        self._pending.discard(key)
+        if n == 0:
+            return text
+        suffix = f" ({n} suppressed)"
+        return text[:max(STATUSTEXT_LEN - len(suffix), 0)] + suffix
+
+
 class AutopilotServer:
     """Owns the autopilot state between control steps; links are polled by the process."""
 
@@ -75,6 +191,8 @@ class AutopilotServer:
         self.imu: ImuSample | None = None  # latest raw IMU sample, for HIGHRES_IMU
         self.on_params: Callable[[Any], None] | None = None  # plant-side parameter groups
         self._unsupported_logged: set[int] = set()  # command ids answered UNSUPPORTED
+        self.texts = StatusTextLimiter()  # STATUSTEXT rate limit (sent/suppressed counts)
+        self._now_s = 0.0  # the latest time seen (poll/publish), for the limiter
         # TIMESYNC answers received (sysid, compid, ts1 ns, link name), for the lockstep peer
         # logic of the process; it clears the list.
         self.timesync_replies: list[tuple[int, int, int, str]] = []
@@ -88,6 +206,7 @@ class AutopilotServer:
 
     # ------------------------------------------------------------------ incoming
     def poll_links(self, now_s: float) -> None:
+        self._now_s = now_s
         for link in self.links:
             for rm in link.conn.poll(0.0):
                 try:
@@ -286,7 +405,12 @@ class AutopilotServer:
 
     # ------------------------------------------------------------------ outgoing
     def statustext(self, severity: int, text: str) -> None:
-        msg = M.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+        """STATUSTEXT on every link, through the rate limit (:class:`StatusTextLimiter`)."""
+        for sev, txt in self.texts.offer(severity, text, self._now_s):
+            self._send_text(sev, txt)
+
+    def _send_text(self, severity: int, text: str) -> None:
+        msg = M.MAVLink_statustext_message(severity, text.encode()[:STATUSTEXT_LEN], 0, 0)
         for link in self.links:
             link.conn.send(msg)
         self._log(f"STATUSTEXT {text}")
@@ -307,8 +431,11 @@ class AutopilotServer:
                              time.monotonic())
 
     def _publish(self, now_s: float, events: list[Any]) -> dict[int, Any]:
+        self._now_s = now_s
         for ev in events:
             self._event(ev)
+        for sev, txt in self.texts.flush(now_s):
+            self._send_text(sev, txt)
         for m in self.params.poll(now_s):
             for link in self.links:
                 link.conn.send(m)
