@@ -3,6 +3,7 @@
 
     python3 tools/dev.py test [pytest args]     # the test suite (ruff + pytest)
     python3 tools/dev.py run CMD [args]         # a console script from the venv, e.g. sitl-flight
+    python3 tools/dev.py bench [--full]         # every benchmark (benchmarks/run_all.py)
 
 Only the standard library is used here, so it works with nothing but Python 3.11 installed.
 """
@@ -41,7 +42,7 @@ def ensure_venv() -> None:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("test", "run"):
+    if not argv or argv[0] not in ("test", "run", "bench"):
         print(__doc__)
         return 2
     ensure_venv()
@@ -53,6 +54,9 @@ def main(argv: list[str]) -> int:
         return subprocess.run(
             [str(BIN / "python"), "-m", "pytest", *argv[1:]], cwd=ROOT, env=env
         ).returncode
+    if argv[0] == "bench":
+        return subprocess.run([str(BIN / "python"), str(ROOT / "benchmarks" / "run_all.py"),
+                               *argv[1:]], cwd=ROOT, env=env).returncode
     if len(argv) < 2:
         print("usage: tools/dev.py run CMD [args]")
         return 2

@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""Run every issue-5 benchmark in one go, one after the other, and keep their output.
+
+    python3 tools/dev.py bench [--full] [--rt-priority N] [--out DIR]
+
+Each benchmark runs as its own process (a fresh interpreter: no benchmark warms another's
+caches) with its default arguments; its output is echoed and written to DIR/<name>.txt as it
+comes, with the load average before and after (the machine is shared: compare figures
+within one run). ``--full`` adds the long ones: batch throughput with N = 1000 (about 10 min
+on 2 idle cores). ``--rt-priority N`` runs the real-time loop under SCHED_FIFO. The soak
+(benchmarks/soak.py, 15 min) is an issue-6 figure and is run on its own.
+RotorPy's anchor needs the bench extra (``.venv/bin/pip install -e '.[bench]'``); without it
+that benchmark reports the missing package and the others go on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def _load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="also batch throughput at N = 1000")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="N")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default runs/bench-<UTC time>)")
+    args = ap.parse_args()
+    out = args.out or HERE.parent / "runs" / time.strftime("bench-%Y%m%dT%H%M%SZ", time.gmtime())
+    out.mkdir(parents=True, exist_ok=True)
+    rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    plan = [
+        ("step_costs", []),
+        ("plant_costs", []),
+        ("companion_cycle", []),
+        ("realtime_factor", []),
+        ("rotorpy_anchor", []),
+        ("batch_throughput", ["--full"] if args.full else []),
+        ("lockstep_factor", []),
+        ("realtime_loop", rt),
+    ]
+    failed = []
+    for name, extra in plan:
+        path = out / f"{name}.txt"
+        cmd = [sys.executable, str(HERE / f"{name}.py"), *extra]
+        print(f"\n=== {name}: {' '.join(cmd[1:])} (load {_load()})", flush=True)
+        t0 = time.monotonic()
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(f"# {' '.join(cmd)}\n# load before: {_load()}\n")
+            fh.flush()
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    text=True, env=dict(os.environ, MPLBACKEND="Agg"))
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                sys.stdout.write(line)
+                fh.write(line)
+                fh.flush()
+            rc = proc.wait()
+            fh.write(f"# exit {rc}, {time.monotonic() - t0:.1f} s wall, load after: {_load()}\n")
+        if rc != 0:
+            failed.append(name)
+    print(f"\noutputs in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
