@@ -97,3 +97,23 @@ def test_bad_arguments():
     res = subprocess.run([SCRIPT, "--scenario", "no_such", "--duration", "1"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "no_such" in res.stderr
+
+
+def test_sigint_stops_a_plant_waiting_for_its_lockstep_peer():
+    """No companion ever answers: the plant waits (up to 60 s for a first peer) but a SIGINT
+    stops it at once, with its logs closed."""
+    proc = subprocess.Popen([SCRIPT, *links(free_udp_ports(3)), "--lockstep",
+                             "--lockstep-peer", "1:191"], stderr=subprocess.PIPE, text=True)
+    try:
+        _started(proc)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+        waited = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped" in err and "Traceback" not in err
+    assert waited < 3.0  # not the 60 s first-peer timeout

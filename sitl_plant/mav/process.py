@@ -170,6 +170,7 @@ class PlantProcess:
         self.server.on_params = lambda table: self.sim.set_switches(table.group(SimSwitches))
         self.every = self.scenario.control_every
         self.pending: list = []
+        self._stop: Callable[[], bool] = lambda: False  # run()'s stop flag, for the waits
         self.tlog = TlogWriter(tlog_path, lambda: self.sim.time_s) if tlog_path else None
         if self.tlog is not None:
             for link in self.server.links:
@@ -286,6 +287,8 @@ class PlantProcess:
         resend = wall0 + period
         beat = wall0
         while True:
+            if self._stop():  # SIGINT/SIGTERM while waiting: stop now, not at the timeout
+                return
             fds = self.filenos()
             now = time.monotonic()
             wait = min(deadline, resend) - now
@@ -330,6 +333,7 @@ class PlantProcess:
 
     def run(self, *, speed: float, lockstep: bool, duration_s: float | None,
             stop: Callable[[], bool]) -> None:
+        self._stop = stop
         dt = self.scenario.control_dt_s
         wall0 = time.monotonic()
         t0 = self.sim.time_s
