@@ -31,6 +31,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="MAVLink runs on the wall clock (not lockstep); the bridge also serves "
                         "a ground station on udp 14550 to watch")
+    lk = p.add_argument_group(
+        "degraded companion link (MAVLink runs; injected by mavlink-bridge, seeded)")
+    lk.add_argument("--link-loss", type=float, default=0.0, metavar="P",
+                    help="probability that a packet on the companion's path is lost, [0, 1)")
+    lk.add_argument("--link-duplicate", type=float, default=0.0, metavar="P",
+                    help="probability that a packet is delivered twice, [0, 1]")
+    lk.add_argument("--link-reorder", type=float, default=0.0, metavar="P",
+                    help="probability that a packet is held 50 ms (later ones overtake it)")
+    lk.add_argument("--link-latency-ms", type=float, default=0.0, metavar="MS",
+                    help="added latency, ms each way (needs --realtime)")
+    lk.add_argument("--link-jitter-ms", type=float, default=0.0, metavar="MS",
+                    help="added uniform jitter U[0, MS) ms on top of the latency (needs "
+                         "--realtime)")
+    lk.add_argument("--link-direction", choices=("both", "to-companion", "to-autopilot"),
+                    default="both", help="impair the bridge's sends to the companion "
+                    "(telemetry), to the autopilot (setpoints), or both (default)")
+    lk.add_argument("--link-seed", type=int, default=1, help="impairment seed (default 1)")
     p.add_argument("--scenario", default="paper", help="shipped scenario name or a .toml path")
     p.add_argument("--controller", default="ndob,pid",
                    help="comma-separated controllers to fly: ndob, pid (default: both)")
@@ -52,11 +69,53 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+_LINK_OPTIONS = (("link_loss", "--link-loss", 0.0, 1.0, False),
+                 ("link_duplicate", "--link-duplicate", 0.0, 1.0, True),
+                 ("link_reorder", "--link-reorder", 0.0, 1.0, True),
+                 ("link_latency_ms", "--link-latency-ms", 0.0, 10_000.0, True),
+                 ("link_jitter_ms", "--link-jitter-ms", 0.0, 10_000.0, True))
+
+
+def link_impairment_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`~mavlink_bridge.transport.LinkImpairment` the ``--link-*`` options ask for,
+    or None when none is set; ConfigError naming the option on a bad value or combination."""
+    import math
+
+    values = {}
+    for attr, option, low, high, high_ok in _LINK_OPTIONS:
+        v = getattr(args, attr)
+        if not (math.isfinite(v) and low <= v and (v <= high if high_ok else v < high)):
+            bracket = "]" if high_ok else ")"
+            raise ConfigError(f"{option} {v!r}: must be in [{low:g}, {high:g}{bracket}")
+        values[attr] = v
+    if not any(values.values()):
+        return None
+    if args.inproc:
+        raise ConfigError("--link-* options impair the MAVLink bridge: not with --inproc")
+    if (values["link_latency_ms"] or values["link_jitter_ms"]) and not args.realtime:
+        raise ConfigError("--link-latency-ms / --link-jitter-ms need --realtime (in lockstep "
+                          "the plant waits for the companion: wall-clock delays never reach "
+                          "simulated time)")
+    if not 0 <= args.link_seed < 2**31:
+        raise ConfigError(f"--link-seed {args.link_seed}: must be in [0, 2^31)")
+    from mavlink_bridge.transport import LinkImpairment
+
+    return LinkImpairment(loss=values["link_loss"], duplicate=values["link_duplicate"],
+                          reorder=values["link_reorder"],
+                          latency_s=values["link_latency_ms"] * 1e-3,
+                          jitter_s=values["link_jitter_ms"] * 1e-3)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.inproc and (args.realtime or args.mode != "motors"):
         print("sitl-flight: --realtime and --mode are for MAVLink runs (without --inproc)",
               file=sys.stderr)
+        return 2
+    try:
+        link = link_impairment_from_args(args)
+    except ConfigError as exc:
+        print(f"sitl-flight: {exc}", file=sys.stderr)
         return 2
     if args.monte_carlo is not None:
         from sitl_plant.montecarlo import cli_main
@@ -84,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     seed = scenario.run.seed if args.seed is None else args.seed
     if not args.inproc:
-        return _mavlink_main(args, scenario, names, out, seed)
+        return _mavlink_main(args, scenario, names, out, seed, link)
     results = {}
     for name in names:
         bar = None
@@ -137,7 +196,7 @@ def _report(args: argparse.Namespace, scenario: Any, results: dict[str, Any], ou
 
 
 def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out: Path,
-                  seed: int) -> int:
+                  seed: int, link: Any = None) -> int:
     import signal
 
     from sitl_plant.flight import FlightError, fly_mavlink
@@ -154,7 +213,9 @@ def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out
               flush=True)
         try:
             results[name] = fly_mavlink(scenario, name, out / name, mode=args.mode, seed=seed,
-                                        realtime=args.realtime)
+                                        realtime=args.realtime, link=link,
+                                        link_direction=args.link_direction,
+                                        link_seed=args.link_seed)
         except FlightError as exc:
             print(f"sitl-flight: {name}: {exc}", file=sys.stderr)
             return 1
@@ -166,6 +227,10 @@ def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out
         "scenario": scenario.name,
         "transport": "mavlink",
         "lockstep": not args.realtime,
+        "link_impairment": None if link is None else {
+            "loss": link.loss, "duplicate": link.duplicate, "reorder": link.reorder,
+            "latency_ms": link.latency_s * 1e3, "jitter_ms": link.jitter_s * 1e3,
+            "direction": args.link_direction, "seed": args.link_seed},
         "seed": seed,
         "source": scenario.source,
         "runs": [{**r.metrics.as_json(), "companion_mode": r.mode,

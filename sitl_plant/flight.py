@@ -39,20 +39,28 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from companion.flightlog import COLUMNS as FLIGHT_COLUMNS
 from companion.flightlog import read_csv_rows, read_flight_log
 from companion.geometry import wrap_pi
+from companion.params import ConfigError
 from sitl_plant.logs import RunLog, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
 from sitl_plant.scenario import Scenario
 from sitl_plant.truthlog import truth_columns
 
+if TYPE_CHECKING:
+    from mavlink_bridge.transport import LinkImpairment
+
 SCENARIO_START_S = 25.0  # take-off, climb to the start (≤ 10 m) and settle fit in this
 GCS_URL = "udpout://127.0.0.1:14550"
 MODES = ("motors", "attitude")
+#: which way the companion link's impairment acts: both ways, or only the bridge's sends to
+#: the companion (telemetry) or to the autopilot (the companion's setpoints and commands)
+LINK_DIRECTIONS = ("both", "to-companion", "to-autopilot")
 
 
 class FlightError(RuntimeError):
@@ -140,6 +148,28 @@ class _Processes:
         return codes
 
 
+def link_impairment_args(link: LinkImpairment, direction: str = "both",
+                         seed: int = 1) -> list[str]:
+    """``mavlink-bridge`` options impairing the companion's path through the bridge: its
+    ``companion`` link (packets the bridge sends to the companion) and/or its ``autopilot``
+    link (packets it sends to the autopilot: on that path, the companion's), ``direction``
+    one of :data:`LINK_DIRECTIONS`. The bridge's reordering delay is its fixed 50 ms."""
+    if direction not in LINK_DIRECTIONS:
+        raise ConfigError(f"link direction {direction!r}: one of {', '.join(LINK_DIRECTIONS)}")
+    names = {"both": ("companion", "autopilot"), "to-companion": ("companion",),
+             "to-autopilot": ("autopilot",)}[direction]
+    out: list[str] = []
+    for option, value in (("--loss", link.loss), ("--duplicate", link.duplicate),
+                          ("--reorder", link.reorder), ("--latency-ms", link.latency_s * 1e3),
+                          ("--jitter-ms", link.jitter_s * 1e3)):
+        if value > 0.0:
+            for name in names:
+                out += [option, f"{name}={value:.12g}"]
+    if out:
+        out += ["--seed", str(seed)]
+    return out
+
+
 def companion_mode(controller: str, mode: str) -> str:
     """What the companion sends for ``controller``: NDOB in ``mode``; PID → position."""
     return "position" if controller == "pid" else mode
@@ -148,11 +178,19 @@ def companion_mode(controller: str, mode: str) -> str:
 def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str = "motors",
                 seed: int | None = None, realtime: bool = False,
                 scenario_start_s: float = SCENARIO_START_S, timeout_s: float | None = None,
-                gcs_url: str | None = None, bridge_loss: float = 0.0) -> MavlinkRun:
+                gcs_url: str | None = None, bridge_loss: float = 0.0,
+                link: LinkImpairment | None = None, link_direction: str = "both",
+                link_seed: int = 1, companion_args: tuple[str, ...] = (),
+                rt_priority: int | None = None) -> MavlinkRun:
     """Fly ``scenario`` with ``controller`` through the three processes; the run folder
     ``folder`` gets every process's log, the .tlog, the truth and companion CSVs.
     ``bridge_loss``: probability that the bridge drops a packet it forwards (each way,
-    seeded), for degraded-link runs."""
+    seeded), for degraded-link runs. ``link``: loss, duplicates, reordering, latency and
+    jitter the bridge injects on the companion's path (``link_direction``, seeded with
+    ``link_seed``; :func:`link_impairment_args`); wall-clock delays act in simulated time
+    only with ``realtime``. ``companion_args``: extra ``companion`` options (e.g. its link
+    health thresholds). ``rt_priority``: the three processes under SCHED_FIFO at this
+    priority (``--rt-priority``; needs root or CAP_SYS_NICE)."""
     if controller not in ("ndob", "pid"):
         raise ValueError(f"controller {controller!r}: ndob or pid")
     if mode not in MODES:
@@ -178,6 +216,8 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
               "--stats-file", str(folder / "bridge_stats.json")]
     if bridge_loss > 0.0:
         bridge += ["--loss", f"{bridge_loss:g}", "--seed", "1"]
+    if link is not None:
+        bridge += link_impairment_args(link, link_direction, link_seed)
     if realtime or gcs_url:
         bridge += ["--endpoint", f"gcs={gcs_url or GCS_URL}"]
     comp = [*_script("companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
@@ -192,6 +232,10 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
         comp += ["--gains", source]
     if not realtime:
         comp.append("--lockstep")
+    comp += list(companion_args)
+    if rt_priority is not None:
+        for cmd in (plant, bridge, comp):
+            cmd += ["--rt-priority", str(rt_priority)]
     procs = _Processes(folder)
     if timeout_s is None:
         # lockstep runs faster than real time; real time takes what it takes, plus margin

@@ -34,6 +34,14 @@ Phases (any of them can end in ABORTED; see "Errors")::
 * HANDBACK: hold the current position and select ``handback`` (HOLD or LAND) until the
   heartbeat shows it → DONE.
 
+Degraded link (``link_degraded``, from :mod:`companion.linkhealth`: round trip, loss or gaps
+beyond its thresholds): a STATUSTEXT "Link DEGRADED: …" (MAV_SEVERITY_CRITICAL), then, once
+OFFBOARD was requested, HANDBACK to ``degraded_handback`` (HOLD: the autopilot's own position
+hold, which needs no link) whatever ``handback`` says; the stream goes on until the heartbeat
+shows the mode, then stops (DONE). CONNECTING waits for a healthy link (until
+``connect_timeout_s``: ABORTED); STREAMING → ABORTED (nothing to hand back). A handback
+already under way is not changed.
+
 Errors: autopilot heartbeat lost (after CONNECTING) → ABORTED, streaming stops so the
 autopilot's own offboard-loss failsafe (COM_OF_LOSS_T → COM_OBL_RC_ACT) takes over; mode
 changed by someone else once in OFFBOARD (failsafe, pilot, ground station), or disarmed in
@@ -65,7 +73,7 @@ from companion.trajectory import Trajectory
 from companion.types import StateEstimate, TrajectoryPoint
 
 NAN = float("nan")
-SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 3, 4, 5, 6  # MAV_SEVERITY
+SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 3, 4, 5, 6  # MAV_SEVERITY
 STATUS_MAX_CHARS = 50  # STATUSTEXT.text
 _PEAK_VEL = 1.875  # quintic min-jerk: max ds/dτ
 _PEAK_ACC = 10.0 / math.sqrt(3.0)  # 5.7735: max d²s/dτ²
@@ -130,7 +138,9 @@ class OffboardInputs:
     """What the machine sees at one step. ``mode``/``armed`` from the autopilot's last
     HEARTBEAT (None/False before one); ``acks`` the COMMAND_ACKs that arrived since the last
     step; ``samples_fresh`` from the link's arrival times; ``link_ready``: streams ACKed and
-    profile parameters read; ``autopilot_error``: the profile's objection to the autopilot."""
+    profile parameters read; ``autopilot_error``: the profile's objection to the autopilot;
+    ``link_degraded``: why the link monitor finds the link degraded (None: healthy, or not
+    monitored)."""
 
     heartbeat_fresh: bool
     armed: bool
@@ -141,6 +151,8 @@ class OffboardInputs:
     acks: tuple[CommandAck, ...] = ()
     stop_requested: bool = False
     autopilot_error: str | None = None
+    link_degraded: str | None = None
+    fault: str | None = None  # the companion's own controller failed (e.g. non-finite input)
 
 
 # ------------------------------------------------------------------------------------------
@@ -256,10 +268,17 @@ class OffboardConfig:
     settle_s: float = 0.5
     goto_timeout_s: float = 20.0  # beyond the path's own duration
     handback_timeout_s: float = 10.0
+    degraded_handback: Mode = Mode.HOLD  # where a degraded link hands back (HOLD or LAND)
+    # the degraded handback's command goes out this many times at once (confirmation 0, 1,
+    # …): on a lossy link a lost command costs retry_s, and the companion's controller flies
+    # meanwhile over the degraded link (20 % loss: all 3 lost 0.8 % of the time)
+    degraded_command_copies: int = 3
 
     def __post_init__(self) -> None:
-        if self.handback not in (Mode.HOLD, Mode.LAND):
-            raise ConfigError(f"OffboardConfig.handback = {self.handback!r}: must be HOLD or LAND")
+        for name in ("handback", "degraded_handback"):
+            if getattr(self, name) not in (Mode.HOLD, Mode.LAND):
+                raise ConfigError(f"OffboardConfig.{name} = {getattr(self, name)!r}: must be "
+                                  "HOLD or LAND")
         for name in ("retry_s", "confirm_timeout_s", "connect_timeout_s", "goto_speed_m_s",
                      "goto_acc_m_s2", "goto_yaw_rate_rad_s", "accept_radius_m",
                      "accept_speed_m_s", "handback_timeout_s"):
@@ -278,6 +297,9 @@ class OffboardConfig:
             raise ConfigError(f"OffboardConfig.duration_s = {self.duration_s!r}: must be > 0")
         if self.start_at_s is not None and not math.isfinite(self.start_at_s):
             raise ConfigError(f"OffboardConfig.start_at_s = {self.start_at_s!r}: must be finite")
+        if not 1 <= self.degraded_command_copies <= 10:
+            raise ConfigError(f"OffboardConfig.degraded_command_copies = "
+                              f"{self.degraded_command_copies!r}: must be in [1, 10]")
         if self.max_attempts < 1:
             raise ConfigError(f"OffboardConfig.max_attempts = {self.max_attempts!r}: must be ≥ 1")
 
@@ -300,6 +322,8 @@ class OffboardState:
     settled_since_s: float = NAN
     fly_t0_s: float = NAN
     reason: str = ""  # why the last error transition happened ("" = none)
+    handback_mode: Mode | None = None  # what HANDBACK selects (None: config.handback)
+    degraded_s: float = NAN  # when the link was declared degraded (NaN: never)
 
 
 class OffboardMachine:
@@ -362,13 +386,14 @@ class OffboardMachine:
         return self.start_point
 
     def _handback(self, st: OffboardState, inp: OffboardInputs, now_s: float,
-                  out: list[Action], reason: str, severity: int) -> OffboardState:
+                  out: list[Action], reason: str, severity: int,
+                  mode: Mode | None = None) -> OffboardState:
+        target = self.config.handback if mode is None else mode
         st = self._to(st, Phase.HANDBACK, now_s, out, reason=reason, severity=severity,
-                      hold=self._hold_here(st, inp))
-        if inp.mode is self.config.handback:
+                      hold=self._hold_here(st, inp), handback_mode=target)
+        if inp.mode is target:
             return self._to(st, Phase.DONE, now_s, out, reason=f"{inp.mode.value} already")
-        return self._send(st, self.config.profile.set_mode(self.config.handback, inp.armed),
-                          now_s, out)
+        return self._send(st, self.config.profile.set_mode(target, inp.armed), now_s, out)
 
     # -- the step --------------------------------------------------------------------------
 
@@ -410,6 +435,21 @@ class OffboardMachine:
         if ph in (Phase.GOTO_START, Phase.FLY) and not inputs.samples_fresh:
             st = self._handback(st, inputs, now_s, out, "samples lost", SEV_WARNING)
             return st, self._emit(st, now_s, out)
+        bad = inputs.link_degraded if inputs.fault is None else inputs.fault
+        if bad is not None and ph not in (Phase.CONNECTING, Phase.HANDBACK):
+            what = "link degraded" if inputs.fault is None else "controller fault"
+            out.append(Status(SEV_CRITICAL, (f"Link DEGRADED: {bad}" if inputs.fault is None
+                                             else f"FAULT: {bad}")[:STATUS_MAX_CHARS]))
+            st = replace(st, degraded_s=now_s)
+            if ph is Phase.STREAMING:
+                return self._to(st, Phase.ABORTED, now_s, out, reason=what,
+                                severity=SEV_ERROR), tuple(out)
+            st = self._handback(st, inputs, now_s, out, what, SEV_CRITICAL,
+                                cfg.degraded_handback)
+            if st.pending is not None:
+                out.extend(SendCommand(st.pending.command, k)
+                           for k in range(1, cfg.degraded_command_copies))
+            return st, self._emit(st, now_s, out)
 
         # -- the phases --------------------------------------------------------------------
         if ph is Phase.CONNECTING:
@@ -417,12 +457,14 @@ class OffboardMachine:
                 return self._to(st, Phase.ABORTED, now_s, out, reason=inputs.autopilot_error,
                                 severity=SEV_ERROR), tuple(out)
             if (inputs.heartbeat_fresh and inputs.link_ready and inputs.samples_fresh
-                    and inputs.estimate is not None):
+                    and inputs.estimate is not None and inputs.link_degraded is None):
                 st = self._to(st, Phase.STREAMING, now_s, out, hold=self._hold_here(st, inputs),
                               stream_since_s=now_s)
             elif now_s - st.started_s >= cfg.connect_timeout_s:
                 what = ("no heartbeat" if not inputs.heartbeat_fresh else
-                        "link not ready" if not inputs.link_ready else "no samples")
+                        "link not ready" if not inputs.link_ready else
+                        "no samples" if not inputs.samples_fresh or inputs.estimate is None
+                        else "link degraded")
                 return self._to(st, Phase.ABORTED, now_s, out, reason=what,
                                 severity=SEV_ERROR), tuple(out)
         elif ph is Phase.STREAMING:
@@ -473,7 +515,8 @@ class OffboardMachine:
             if cfg.duration_s is not None and now_s - st.fly_t0_s >= cfg.duration_s:
                 st = self._handback(st, inputs, now_s, out, "trajectory done", SEV_INFO)
         elif ph is Phase.HANDBACK:
-            if mode is cfg.handback or (not inputs.armed and st.armed_seen):
+            target = cfg.handback if st.handback_mode is None else st.handback_mode
+            if mode is target or (not inputs.armed and st.armed_seen):
                 st = self._to(st, Phase.DONE, now_s, out,
                               reason=f"{mode.value if mode else 'unknown'}, "
                                      f"{'armed' if inputs.armed else 'disarmed'}")
