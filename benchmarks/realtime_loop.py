@@ -106,6 +106,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: temporary)")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                    help="run the three processes under SCHED_FIFO at priority N")
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
     out = args.out or Path(tempfile.mkdtemp(prefix="realtime_loop_"))
@@ -125,7 +127,8 @@ def main() -> int:
     sampler.start()
     run = None
     try:
-        run = flight.fly_mavlink(sc, "ndob", folder, realtime=True)
+        run = flight.fly_mavlink(sc, "ndob", folder, realtime=True,
+                                 rt_priority=args.rt_priority)
     except flight.FlightError as exc:  # the timing rows are still worth reading
         print(f"the flight failed: {str(exc).splitlines()[0]}")
     finally:

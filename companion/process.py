@@ -56,6 +56,12 @@ from companion.flightlog import FlightLog
 from companion.flightplan import load_flight_plan
 from companion.geo import GeoPoint, MapProjection
 from companion.geometry import body_z_ned, euler_to_quat
+from companion.linkhealth import (
+    LinkHealthInputs,
+    LinkHealthMonitor,
+    LinkHealthParams,
+    LinkHealthState,
+)
 from companion.mavlink.link import CompanionLink, LinkUpdate, companion_connection
 from companion.mavlink.mission_client import (
     DownloadPhase,
@@ -76,7 +82,7 @@ from companion.mavlink.offboard import (
     Status,
 )
 from companion.mavlink.profile import Mode, Px4Profile, command
-from companion.params import ConfigError
+from companion.params import ConfigError, specs
 from companion.trajectory import Helix, Trajectory
 from companion.types import AttitudeSample, ImuSample, PositionSample, StateEstimate
 from companion.waypoints import MinSnapTrajectory
@@ -89,6 +95,7 @@ from mavlink_bridge.cli import (
 )
 from mavlink_bridge.connection import ReceivedMessage
 from mavlink_bridge.params import ParamServer, ParamTable
+from mavlink_bridge.sched import add_rt_arguments, apply_rt_priority, freeze_startup_objects
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 
@@ -105,6 +112,7 @@ IDLE_THRUST = 0.15
 TAKEOFF_THRUST = 1.25
 _ID_TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
 _ID_GPS_GLOBAL_ORIGIN = M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+_ID_EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
 
 
@@ -132,6 +140,8 @@ class CompanionConfig:
     pid_gains: PidGains = PidGains()
     mission_speed_m_s: float = 1.0
     mission_acc_m_s2: float = 1.0
+    # link health thresholds (companion/linkhealth.py); None: not monitored
+    link_health: LinkHealthParams | None = LinkHealthParams()
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -203,6 +213,7 @@ class Companion:
         self.mission: MissionPath | None = None
         self.stop_requested = False
         self.fatal: str | None = None  # gave up before OFFBOARD (e.g. no mission)
+        self.fault_reason: str | None = None  # the controller failed: hand back, never again
         self.steps = 0
         self.statuses: list[str] = []
         self._ctrl: object | None = None  # controller state while active (GOTO/FLY/HANDBACK)
@@ -217,11 +228,18 @@ class Companion:
         self._ground_z_m = 0.0  # motors mode: NED z where the vehicle was armed
         self._armed_s: float | None = None  # motors mode: take-off started (on the ground)
         self._airborne = False
+        self._landed_state = M.MAV_LANDED_STATE_UNDEFINED  # EXTENDED_SYS_STATE, last heard
         self._mission_client: MissionClient | None = None
         self._mission_dl: MissionDownload | None = None
         self._origin: GeoPoint | None = None
         self._origin_asked_s = -math.inf
         self.flight_log = FlightLog(log_path, _PHASES) if log_path is not None else None
+        # link health: TIMESYNC round trips, sample loss and gaps (degraded → Hold)
+        lh = config.link_health
+        self.health = LinkHealthMonitor(lh) if lh is not None else None
+        self.health_state: LinkHealthState | None = \
+            self.health.init() if self.health is not None else None
+        self._timesync_answers: list[int] = []
 
     def _clock(self) -> float:
         return self._tick_s if self._lockstep else time.monotonic()
@@ -266,14 +284,19 @@ class Companion:
             if mid == _ID_TIMESYNC and msg.tc1 == 0 and not self._lockstep:
                 # answered as MAVSDK and PX4 do (in lockstep the loop answers after the step)
                 link.send(M.MAVLink_timesync_message(max(1, round(now_s * 1e9)), msg.ts1))
+            elif mid == _ID_TIMESYNC and msg.tc1 != 0 and _source(msg) == link.target:
+                self._timesync_answers.append(int(msg.ts1))  # an answer to our request
             elif mid == _ID_GPS_GLOBAL_ORIGIN and _source(msg) == link.target:
                 self._origin = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7,
                                         msg.altitude * 1e-3)
+            elif mid == _ID_EXTENDED_SYS_STATE and _source(msg) == link.target:
+                self._landed_state = int(msg.landed_state)
         return u
 
     def _control(self, u: LinkUpdate, now_s: float) -> None:
         link = self.link
         self._estimate(u.samples, now_s)
+        degraded = self._link_health(u, now_s)
         if self.machine is None:
             if self.fatal is not None:
                 return
@@ -292,13 +315,21 @@ class Companion:
             estimate=self.estimate, samples_fresh=u.samples_fresh,
             link_ready=u.streams_ready and self.profile.ready, acks=u.acks,
             stop_requested=self.stop_requested,
-            autopilot_error=self.profile.check_autopilot(ap.autopilot) if ap else None)
+            autopilot_error=self.profile.check_autopilot(ap.autopilot) if ap else None,
+            link_degraded=degraded, fault=self.fault_reason)
         self.state, actions = self.machine.step(self.state, inp, now_s)
         self._out = None
         sp_sent: Setpoint | None = None
         for act in actions:
             if isinstance(act, Setpoint):
-                self._setpoint(act, now_s)
+                try:
+                    self._setpoint(act, now_s)
+                except ValueError as exc:
+                    # e.g. a diverged estimate: nothing is sent this step, and the machine
+                    # hands back to the autopilot's Hold next step (as for a degraded link)
+                    if self.fault_reason is None:
+                        self.fault_reason = str(exc)[:80]
+                        self._log(f"companion: controller fault: {exc}")
                 sp_sent = act
             elif isinstance(act, SendCommand):
                 link.send_command_long(act.command, act.confirmation)
@@ -312,6 +343,26 @@ class Companion:
                                  _PHASES.index(self.state.phase.value), sp_sent.t_traj_s,
                                  sp_sent.reference, self.estimate, *o)
         self.steps += 1
+
+    def _link_health(self, u: LinkUpdate, now_s: float) -> str | None:
+        """Step the link monitor (TIMESYNC request out when due); the reason the link is
+        degraded, or None."""
+        if self.health is None or self.health_state is None or self.finished:
+            return None  # (done or aborted: nothing more is sent but the heartbeat)
+        times = tuple(s.time_s for s in u.samples if isinstance(s, AttitudeSample))
+        self.health_state, out = self.health.step(
+            self.health_state, LinkHealthInputs(tuple(self._timesync_answers), times), now_s)
+        self._timesync_answers.clear()
+        st = self.health_state
+        if out.timesync_request_ns is not None:
+            self.link.send(M.MAVLink_timesync_message(0, out.timesync_request_ns))
+        if out.became_degraded:
+            self._log(f"companion: link degraded ({st.reason}) after {st.rtt_measured} "
+                      f"round trips, last {st.rtt_s * 1e3:.1f} ms")
+        elif out.became_healthy:
+            self._log(f"companion: link healthy again (rtt {st.rtt_s * 1e3:.1f} ms, loss "
+                      f"{100 * st.loss:.0f} %)")
+        return st.reason if st.degraded else None
 
     def _fail(self, reason: str) -> None:
         self.fatal = reason
@@ -441,6 +492,8 @@ class Companion:
         self.reference = sp
         link, c, est = self.link, self.config, self.estimate
         tgt = link.target
+        if self.fault_reason is not None and c.mode != "position":
+            return  # the controller failed: the autopilot's Hold flies, nothing from us
         if c.mode == "position" or est is None:
             link.send_setpoint(self.profile.position_setpoint(
                 sp.reference, target=tgt, time_boot_ms=link.time_boot_ms(now_s)))
@@ -503,6 +556,13 @@ class Companion:
         if not armed:
             self._armed_s = None
         elif self._armed_s is None:
+            if self._landed_state == M.MAV_LANDED_STATE_IN_AIR:
+                # taking over a vehicle already flying (e.g. in Hold after another session):
+                # no take-off, the cascade (observers fresh) from here
+                self._airborne = True
+                self._ctrl = None
+                self._log("companion: taking over in the air")
+                return False
             self._armed_s = now_s
             self._ground_z_m = float(est.pos_ned_m[2])
         if armed and float(est.pos_ned_m[2]) < self._ground_z_m - LIFTOFF_M:
@@ -534,12 +594,12 @@ class Companion:
 
     def run(self, *, stop: Callable[[], bool] = lambda: False, timeout_s: float | None = None,
             clock: Callable[[], float] = time.monotonic) -> Phase:
-        """Real time: step when the autopilot's samples arrive, as PX4's controllers run on
-        each new sensor sample, so a sample waits for no timer (the plant sends each control
-        step's telemetry as one datagram). With no sample for ``1.5·dt`` the loop steps on
-        its own clock every ``dt`` (the link and offboard timeouts go on); ``stop()`` true →
-        hand back. ``timeout_s`` (from the start): stop requested, then 10 s more for the
-        handback. Returns the final phase."""
+        """Real time: step when a new ATTITUDE sample arrives (not a duplicated or late one),
+        as PX4's controllers run on each new sensor sample, so a sample waits for no timer
+        (the plant sends each control step's telemetry as one datagram). With no sample for
+        ``1.5·dt`` the loop steps on its own clock every ``dt`` (the link and offboard
+        timeouts go on); ``stop()`` true → hand back. ``timeout_s`` (from the start): stop
+        requested, then 10 s more for the handback. Returns the final phase."""
         dt = self.config.dt_s
         conn = self.link.conn
         target = self.link.target
@@ -547,6 +607,7 @@ class Companion:
         nxt = t0  # the next step on our own clock, while no samples come
         buf: list[ReceivedMessage] = []
         on_samples = 0
+        last_ms = -1  # the newest ATTITUDE time_boot_ms seen
         while not self.finished:
             now = clock()
             if not self.stop_requested and (stop() or (timeout_s is not None
@@ -567,9 +628,15 @@ class Companion:
             fresh = False
             for rm in conn.poll(0.0):
                 buf.append(rm)
-                if (not fresh and rm.msg.get_msgId() in _SAMPLE_IDS
+                msg = rm.msg
+                if (msg.get_msgId() == _ID_ATTITUDE
                         and (rm.system_id, rm.component_id) == target):
-                    fresh = True
+                    # a new sample, not a duplicated or late (reordered) one: each step
+                    # integrates dt, so a stale datagram must not add a step
+                    t_ms = msg.time_boot_ms
+                    if t_ms > last_ms or t_ms < last_ms - 10_000:  # or the autopilot rebooted
+                        last_ms = t_ms
+                        fresh = True
             now = clock()
             if fresh or now >= nxt:
                 self.step(now, buf)
@@ -614,6 +681,7 @@ class Companion:
             fds = conn.transport.filenos()
             if fds:
                 select.select(fds, [], [], 0.02)
+            self.link.begin_cycle()
             rms = conn.poll(0.0)
             ticks: list[int] = []
             for rm in rms:
@@ -655,8 +723,8 @@ class Companion:
 
 
 _PHASES = tuple(p.value for p in Phase)
-# the autopilot's per-step telemetry: a step is due when one of these arrives (run)
-_SAMPLE_IDS = frozenset((M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_HIGHRES_IMU))
+# the autopilot's per-step telemetry: a step is due when a new one arrives (run)
+_ID_ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
 
 
 def _source(msg: Any) -> tuple[int, int]:
@@ -699,8 +767,36 @@ def _parser() -> argparse.ArgumentParser:
                    help="after an abort because the autopilot was lost, wait for it again "
                         "and fly again (a fresh start: OFFBOARD, arm, climb, fly), until "
                         "stopped; the n-th session after the first logs to CSV.n")
+    p.add_argument("--no-link-health", action="store_true",
+                   help="do not monitor the link (TIMESYNC round trip, sample loss and gaps; "
+                        "by default a degraded link hands back to Hold)")
+    p.add_argument("--link-health-param", action="append", default=[], metavar="LH_X=V",
+                   help="a link health threshold (LH_RTT_MAX, LH_RTT_OK, LH_RTT_N, LH_LOSS_MAX, "
+                        "... in SI units; repeatable)")
+    add_rt_arguments(p)
     add_security_arguments(p, "the autopilot link")
     return p
+
+
+def link_health_from_args(args: argparse.Namespace) -> LinkHealthParams | None:
+    """The link health thresholds the command line asks for (None: not monitored)."""
+    if args.no_link_health:
+        if args.link_health_param:
+            raise ConfigError("--link-health-param with --no-link-health")
+        return None
+    fields = {spec.name: spec.field for spec in specs(LinkHealthParams)}
+    values: dict[str, float] = {}
+    for text in args.link_health_param:
+        name, sep, value = text.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ConfigError(f"--link-health-param {text!r}: expected NAME=NUMBER") from None
+        if not sep or name.strip() not in fields:
+            raise ConfigError(f"--link-health-param {text!r}: expected NAME=NUMBER, NAME one "
+                              f"of {', '.join(fields)}")
+        values[fields[name.strip()]] = int(v) if v.is_integer() else v
+    return LinkHealthParams.from_mapping(values, "--link-health-param")
 
 
 #: abort reasons after which ``--reconnect`` starts again: the autopilot went away
@@ -736,7 +832,8 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
     return CompanionConfig(mode=args.mode, controller=args.controller, airframe=args.airframe,
                            duration_s=args.duration, start_at_s=args.start_at,
                            mission_speed_m_s=args.speed,
-                           handback=Mode.HOLD if args.handback == "hold" else Mode.LAND, **kw)
+                           handback=Mode.HOLD if args.handback == "hold" else Mode.LAND,
+                           link_health=link_health_from_args(args), **kw)
 
 
 def _reason(comp: Companion) -> str:
@@ -749,6 +846,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
         sec: Security = security_from_args(args)
         transport = open_transport(args.connect)
+        try:
+            sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing open
+        except ConfigError:
+            transport.close()
+            raise
     except (ConfigError, TransportError, ValueError) as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return 2
@@ -769,8 +871,9 @@ def main(argv: list[str] | None = None) -> int:
             comp._log(f"companion: {args.connect}, mode {cfg.mode}, controller "
                       f"{cfg.controller}, trajectory {args.trajectory}"
                       + (", lockstep" if args.lockstep else "")
-                      + f"; {describe_security(sec)}"
+                      + f"; {describe_security(sec)}; {sched}"
                       + (f"; session {session}" if args.reconnect else ""))
+            freeze_startup_objects()
             if args.lockstep:
                 phase = comp.run_lockstep(stop=lambda: flag["stop"])
             else:

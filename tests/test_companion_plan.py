@@ -4,6 +4,7 @@ and the flight log written as it goes."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -82,7 +83,13 @@ def test_flight_log_reads_back_while_and_after_writing(tmp_path):
     est = StateEstimate(0.0, np.array([1.1, 2.0, -3.0]), z, z, z)
     for k in range(5):
         log.step(k * 0.004, 1, k * 0.004, ref, est, None, 11.0, None, z, None)
-    phases, rows = read_flight_log(path)  # still open: every row is already on disk
+    # still open: every row reaches the disk within moments (a background thread writes them)
+    deadline = time.monotonic() + 2.0
+    while True:
+        phases, rows = read_flight_log(path)
+        if rows.shape[0] == 5 or time.monotonic() > deadline:
+            break
+        time.sleep(0.01)
     assert phases == ("connecting", "fly") and rows.shape == (5, len(COLUMNS))
     log.close()
     assert rows[-1, COLUMNS.index("ref_pos_d_m")] == -3.0

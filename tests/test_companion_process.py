@@ -211,3 +211,36 @@ def test_companion_flies_through_the_bridge_with_20_percent_loss():
     finally:
         proc.close()
         router.close()
+
+
+def test_motor_mode_takes_over_a_vehicle_already_in_the_air():
+    """A second companion session (motor mode) on a vehicle left hovering in Hold by the
+    first: the autopilot says IN_AIR, so no ground take-off at idle thrust (it would drop);
+    the cascade takes over where it is and flies the helix."""
+    cfg = CompanionConfig(mode="motors", controller="ndob", duration_s=3.0)
+    ls = Lockstep(cfg)
+    try:
+        ls.run_until(lambda: ls.comp.finished, 40.0)
+        assert ls.comp.phase is Phase.DONE
+        for _ in range(round(2.0 / DT)):  # the autopilot holds it
+            ls.tick()
+        z0 = float(ls.proc.sim.state.pos_ned_m[2])
+        assert z0 < -2.0
+        ls.comp.close()
+        ls.logs.clear()
+        ls.errors.clear()
+        ls.fly_t.clear()
+        a, b = MemoryTransport.pair(clock=ls.now)  # a new link for the new session
+        ls.proc.server.links[0].conn.transport = a
+        ls.comp = Companion(b, cfg, clock=ls.now, log=ls.logs.append)
+        lowest = z0
+        while not ls.comp.finished and ls.now() < 80.0:
+            ls.tick()
+            lowest = max(lowest, float(ls.proc.sim.state.pos_ned_m[2]))
+        assert "companion: taking over in the air" in ls.logs, ls.logs
+        assert ls.comp.phase is Phase.DONE and ls.fly_t, ls.logs[-5:]
+        assert lowest < z0 + 0.3  # it never dropped
+        err = np.linalg.norm(np.array(ls.errors)[np.array(ls.fly_t) >= 1.0], axis=1)
+        assert err.max() < 0.3
+    finally:
+        ls.close()

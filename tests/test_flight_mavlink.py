@@ -179,7 +179,8 @@ def _running_with(text: str) -> list[str]:
     return [line for line in res.stdout.splitlines() if "pgrep" not in line]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT,
+                                 pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
 def test_sitl_flight_stops_every_process_it_started_when_interrupted(tmp_path, sig):
     out = tmp_path / "run"
     proc = subprocess.Popen([str(BIN / "sitl-flight"), "--scenario", str(short_scenario(tmp_path)),

@@ -387,13 +387,17 @@ def test_reposition_to_an_impossible_latitude_is_denied():
     r = rig("air")
     for lat, lon in ((91.0, 8.5), (47.4, 181.0), (-1e30, 8.5)):
         n0 = len(r.companion_inbox)
+        suppressed0 = r.server.texts.suppressed
         got = r.command(C.MAV_CMD_DO_REPOSITION, -1, 0, 0, NAN, lat, lon, 500.0,
                         conn=r.companion)
         del got
         acks = of(r.companion_inbox[n0:], "COMMAND_ACK")
         assert [a.result for a in acks] == [M.MAV_RESULT_DENIED], (lat, lon)
+        # the reason is told, or counted by the STATUSTEXT rate limit (the shared rig may
+        # have had this family of texts from the fuzz inputs before)
         assert any("latitude" in m.text or "longitude" in m.text
-                   for m in of(r.companion_inbox[n0:], "STATUSTEXT"))
+                   for m in of(r.companion_inbox[n0:], "STATUSTEXT")) or (
+            r.server.texts.suppressed > suppressed0)
 
 
 # ------------------------------------------------------------------------------------------

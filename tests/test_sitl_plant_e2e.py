@@ -523,8 +523,11 @@ def test_offboard_loss_falls_back_to_hold(plant):
     run_async(flight(), 90.0)
 
 
-EXAMPLE_SCRIPTS = ["mavsdk_takeoff_land.py", "mavsdk_mission.py", "mavsdk_offboard.py",
-                   "pymavlink_takeoff_land.py", "pymavlink_params.py"]
+# the mission example is slow-marked: the same upload-and-fly path is covered by
+# test_mavsdk_takeoff_mission_rtl and the companion's mission test (suite time budget)
+EXAMPLE_SCRIPTS = ["mavsdk_takeoff_land.py",
+                   pytest.param("mavsdk_mission.py", marks=pytest.mark.slow),
+                   "mavsdk_offboard.py", "pymavlink_takeoff_land.py", "pymavlink_params.py"]
 
 
 @pytest.mark.parametrize("script", EXAMPLE_SCRIPTS)
