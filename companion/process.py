@@ -83,6 +83,7 @@ from companion.mavlink.offboard import (
 )
 from companion.mavlink.profile import Mode, Px4Profile, command
 from companion.params import ConfigError, specs
+from companion.threads import single_threaded_blas
 from companion.trajectory import Helix, Trajectory
 from companion.types import AttitudeSample, ImuSample, PositionSample, StateEstimate
 from companion.waypoints import MinSnapTrajectory
@@ -873,6 +874,7 @@ def main(argv: list[str] | None = None) -> int:
                       + (", lockstep" if args.lockstep else "")
                       + f"; {describe_security(sec)}; {sched}"
                       + (f"; session {session}" if args.reconnect else ""))
+            single_threaded_blas()
             freeze_startup_objects()
             if args.lockstep:
                 phase = comp.run_lockstep(stop=lambda: flag["stop"])

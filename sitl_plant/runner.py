@@ -26,6 +26,7 @@ from companion.control.ndob import NdobController
 from companion.control.pid import PidController
 from companion.estimation.ekf import ekf_init, ekf_step
 from companion.geometry import wrap_pi
+from companion.threads import single_threaded_blas
 from companion.types import (
     AttitudeSample,
     PositionSample,
@@ -88,6 +89,7 @@ def run_inproc(
     control steps later (0: at once). 1 is what a controller on the far side of a MAVLink
     link gets in lockstep (its command reaches the autopilot's next cycle); the tuning uses
     it so that the gains keep a delay margin."""
+    single_threaded_blas()
     if actuation_delay_steps < 0:
         raise ValueError(f"actuation_delay_steps = {actuation_delay_steps}: must be ≥ 0")
     wall0 = time.perf_counter()

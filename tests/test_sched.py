@@ -48,3 +48,13 @@ def test_the_processes_refuse_a_bad_priority(script):
                        timeout=60)
     assert r.returncode == 2
     assert "--rt-priority = 150" in r.stderr
+
+
+def test_blas_runs_single_threaded_after_the_call():
+    code = ("import numpy, threadpoolctl\nfrom companion.threads import single_threaded_blas\n"
+            "single_threaded_blas(); single_threaded_blas()\n"
+            "print(sorted({p['num_threads'] for p in threadpoolctl.threadpool_info()"
+            " if p['user_api'] == 'blas'}))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.strip()
+    assert out == "[1]"

@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.fileio import AppendLog
 from companion.flightlog import CsvRows
 from companion.params import ConfigError
+from companion.threads import single_threaded_blas
 from companion.types import ImuSample
 from mavlink_bridge.cli import (
     add_security_arguments,
@@ -458,6 +459,7 @@ def main(argv: list[str] | None = None) -> int:
              + (", lockstep" if args.lockstep else f", speed {args.speed:g}")
              + (f" with peer {args.lockstep_peer[0]}:{args.lockstep_peer[1]}"
                 if args.lockstep_peer else "") + "; " + describe_security(sec) + "; " + sched)
+    single_threaded_blas()
     freeze_startup_objects()
     try:
         proc.run(speed=args.speed, lockstep=args.lockstep, duration_s=args.duration,
