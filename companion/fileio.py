@@ -36,14 +36,21 @@ class AppendLog:
     chunk, which it writes with one ``os.write`` (no user-space buffer): a reader sees whole
     chunks, and a process killed at any moment loses only the chunks still queued (the last
     milliseconds). A write error in the thread stops the log and is raised by the next
-    :meth:`flush` or :meth:`close`. ``background=False``: written in the caller's thread.
+    :meth:`flush` or :meth:`close`. ``head`` (e.g. a CSV header) is written before the
+    constructor returns. ``background=False``: written in the caller's thread.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, background: bool = True) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, background: bool = True,
+                 head: bytes = b"") -> None:
         self.path = Path(path)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self._buf: list[bytes] = []
         self._error: OSError | None = None
+        try:
+            self._write_all(head)  # at once: a reader never sees the file without its header
+        except OSError:
+            os.close(self._fd)
+            raise
         self._queue: queue.SimpleQueue[bytes | None] | None = None
         self._thread: threading.Thread | None = None
         if background:

@@ -40,10 +40,9 @@ class CsvRows:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.columns = columns
-        self._log: AppendLog | None = AppendLog(path)
         head = "".join(f"# {line}\n" for line in comment.splitlines())
-        self._log.write((head + ",".join(columns) + "\n").encode("ascii"))
-        self._log.flush()
+        self._log: AppendLog | None = AppendLog(
+            path, head=(head + ",".join(columns) + "\n").encode("ascii"))
         self.rows = 0
 
     def write(self, values: tuple[float, ...] | list[float]) -> None:

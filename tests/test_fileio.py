@@ -38,6 +38,8 @@ def test_append_log_reports_a_write_error(tmp_path):
 def test_csv_rows_are_whole_and_readable_while_open(tmp_path):
     path = tmp_path / "rows.csv"
     rows = CsvRows(path, ("t_s", "x_m"), comment="test")
+    # the header is there as soon as the log exists (the rows follow from the thread)
+    assert path.read_text() == "# test\nt_s,x_m\n"
     for i in range(500):
         rows.write((i * 0.004, float(i)))
     rows.close()
