@@ -3,7 +3,8 @@
 On Linux PX4 runs its work queues under SCHED_FIFO; here the plant, the bridge and the
 companion can do the same, so that a 250 Hz loop on a shared machine is not preempted by
 ordinary jobs (the loops block in ``select`` between steps, so a FIFO process does not starve
-the machine). Needs root or CAP_SYS_NICE; refused with a clear error otherwise.
+the machine). Needs root or CAP_SYS_NICE; refused with a clear error otherwise. It also asks
+the kernel to keep the CPUs out of deep idle states while the process runs (PM QoS).
 """
 
 from __future__ import annotations
@@ -42,7 +43,31 @@ def apply_rt_priority(priority: int | None) -> str:
                           "root or CAP_SYS_NICE") from None
     except OSError as exc:
         raise ConfigError(f"--rt-priority {priority}: {exc.strerror}") from None
-    return f"SCHED_FIFO priority {priority}"
+    return f"SCHED_FIFO priority {priority}, " + _hold_cpu_latency()
+
+
+_qos_fd: int | None = None  # held open for the process's life: the request lasts while open
+
+
+def _hold_cpu_latency() -> str:
+    """Ask the kernel (PM QoS, /dev/cpu_dma_latency, as cyclictest does) to keep the CPUs out
+    of idle states slower than 0 µs to leave: on an idle machine the first wake-up after a
+    deep sleep cost the 250 Hz loop more than 1 ms at p99 (docs/performance.md). Best effort:
+    without the device or the right, the priority alone applies."""
+    global _qos_fd
+    if _qos_fd is not None:
+        return "CPU latency 0 µs"
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    except OSError as exc:
+        return f"no CPU latency request ({exc.strerror})"
+    try:
+        os.write(fd, (0).to_bytes(4, "little", signed=True))
+    except OSError as exc:
+        os.close(fd)
+        return f"no CPU latency request ({exc.strerror})"
+    _qos_fd = fd
+    return "CPU latency 0 µs"
 
 
 def freeze_startup_objects() -> None:

@@ -34,7 +34,7 @@ def test_applied_in_a_child_or_refused_with_the_reason():
             "except ConfigError as e:\n    print('refused', e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=30, check=True).stdout.strip()
-    assert out == "SCHED_FIFO priority 3 True" or (
+    assert out.startswith("SCHED_FIFO priority 3, ") and out.endswith(" True") or (
         out.startswith("refused") and "CAP_SYS_NICE" in out), out
 
 
