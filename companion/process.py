@@ -603,12 +603,10 @@ class Companion:
         requested, then 10 s more for the handback. Returns the final phase."""
         dt = self.config.dt_s
         conn = self.link.conn
-        target = self.link.target
         t0 = clock()
         nxt = t0  # the next step on our own clock, while no samples come
         buf: list[ReceivedMessage] = []
         on_samples = 0
-        last_ms = -1  # the newest ATTITUDE time_boot_ms seen
         while not self.finished:
             now = clock()
             if not self.stop_requested and (stop() or (timeout_s is not None
@@ -629,15 +627,9 @@ class Companion:
             fresh = False
             for rm in conn.poll(0.0):
                 buf.append(rm)
-                msg = rm.msg
-                if (msg.get_msgId() == _ID_ATTITUDE
-                        and (rm.system_id, rm.component_id) == target):
-                    # a new sample, not a duplicated or late (reordered) one: each step
-                    # integrates dt, so a stale datagram must not add a step
-                    t_ms = msg.time_boot_ms
-                    if t_ms > last_ms or t_ms < last_ms - 10_000:  # or the autopilot rebooted
-                        last_ms = t_ms
-                        fresh = True
+                # each step integrates dt, so a stale (duplicated, reordered) datagram must
+                # not add a step
+                fresh = fresh or self.link.brings_new_attitude(rm)
             now = clock()
             if fresh or now >= nxt:
                 self.step(now, buf)
@@ -724,8 +716,6 @@ class Companion:
 
 
 _PHASES = tuple(p.value for p in Phase)
-# the autopilot's per-step telemetry: a step is due when a new one arrives (run)
-_ID_ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
 
 
 def _source(msg: Any) -> tuple[int, int]:

@@ -20,10 +20,11 @@ survive), following MAVLink's routing rules (https://mavlink.io/en/guide/routing
   own (no heartbeat): it is transparent.
 * Expiry (``peer_timeout_s``, default 10 s): a peer of a *listening* datagram link (udpin: its
   clients are learned, not configured) that has sent no valid frame for that long is
-  forgotten — its routes, its per-source statistics in the link's connection, and its share
-  of the link's broadcasts (the transport keeps up to ``max_peers`` addresses it heard, dead
-  ones included; a GCS that reconnects from a new port would otherwise get every broadcast at
-  the old one too). A forgotten peer that speaks again is learned again. Checked once a
+  forgotten — its routes, its per-source statistics in the link's connection, and its place
+  in the transport's peers (``Transport.forget``; the transport keeps up to ``max_peers``
+  addresses it heard, dead ones included, so a GCS that reconnects from a new port would
+  otherwise get every broadcast at the old one too). A forgotten peer that speaks again is
+  learned again. Checked once a
   second in :meth:`step`; configured links (udpout, TCP, serial, memory) never expire.
 
 The target fields are looked up in pymavlink's field list of each message (every message with
@@ -124,6 +125,9 @@ class ImpairedTransport(Transport):
     @property
     def peers(self) -> tuple[Peer, ...]:
         return self.inner.peers
+
+    def forget(self, peer: Peer) -> None:
+        self.inner.forget(peer)
 
     @property
     def in_flight(self) -> int:
@@ -434,10 +438,6 @@ class Router:
             for link in self.links
         ]
         self._heard: dict[tuple[int, Peer], float] = {}  # (link, peer) -> last valid frame
-        self._expired: list[set[Peer]] = [set() for _ in self.links]  # still in transport.peers
-        # per link: the peers a broadcast goes to while some expired peer is still in the
-        # transport's list (None: all of them, transport.send)
-        self._bcast: list[tuple[Peer, ...] | None] = [None] * len(self.links)
         self._next_expiry_s = self._start_s + 1.0
         self.expired_peers = 0
         self.messages_in = 0
@@ -473,9 +473,6 @@ class Router:
         key = (sysid, compid)
         if self._learns_peers[src]:
             self._heard[(src, rx.peer)] = self._clock()  # the router's clock
-            if rx.peer in self._expired[src]:  # back after its expiry
-                self._expired[src].discard(rx.peer)
-                self._update_broadcast(src)
         sources = self._routes.get(key)
         peers = sources.get(src) if sources is not None else None
         if peers is None or rx.peer not in peers:
@@ -529,14 +526,7 @@ class Router:
             if i in sources:
                 continue
             batch = self._batch
-            only = self._bcast[i]
-            if only is not None:  # some of the transport's peers expired: the live ones
-                if batch is not None and self._batchable[i]:
-                    batch[i].extend((peer, raw) for peer in only)
-                else:
-                    for peer in only:
-                        out.transport.send_to(raw, peer)
-            elif batch is not None and self._batchable[i]:
+            if batch is not None and self._batchable[i]:
                 batch[i].append((None, raw))
             else:
                 out.transport.send(raw)
@@ -582,8 +572,6 @@ class Router:
         sources.setdefault(src, {})[peer] = None
         if key[0] != 0:
             self._systems.setdefault(key[0], {}).setdefault(src, {})[peer] = None
-        if self._expired[src]:
-            self._update_broadcast(src)  # a new peer: broadcasts reach it too
         return sources
 
     # -- expiry of learned peers -------------------------------------------------------------
@@ -591,17 +579,21 @@ class Router:
         """Forget the peers of listening datagram links silent for ``peer_timeout_s``
         (routes, per-source statistics, broadcasts); return how many (see module docstring).
         Called by :meth:`step` once a second."""
-        if self.peer_timeout_s is None or not self._heard:
+        if self.peer_timeout_s is None:
             return 0
         now = self._clock() if now_s is None else now_s
+        # a peer the transport (re)learned from datagrams with no valid frame yet: its
+        # silence counts from now
+        for i, learns in enumerate(self._learns_peers):
+            if learns:
+                for peer in self.links[i].transport.peers:
+                    self._heard.setdefault((i, peer), now)
         horizon = now - self.peer_timeout_s
         stale = [k for k, t in self._heard.items() if t < horizon]
         for i, peer in stale:
             del self._heard[(i, peer)]
-            self._expired[i].add(peer)
+            self.links[i].transport.forget(peer)  # broadcasts no longer reach it
             self._forget(i, peer)
-        for i in sorted({i for i, _ in stale}):
-            self._update_broadcast(i)
         self.expired_peers += len(stale)
         return len(stale)
 
@@ -622,12 +614,6 @@ class Router:
         sources = self.links[i].connection.stats.sources
         for k in [k for k in sources if k[0] == peer]:
             del sources[k]
-
-    def _update_broadcast(self, i: int) -> None:
-        expired = self._expired[i]
-        current = self.links[i].transport.peers
-        expired.intersection_update(current)  # the transport forgot the others (bounded)
-        self._bcast[i] = tuple(p for p in current if p not in expired) if expired else None
 
     def _expire_seen(self, horizon_s: float) -> None:
         order, seen = self._seen_order, self._seen

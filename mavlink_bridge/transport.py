@@ -116,6 +116,11 @@ class Transport(ABC):
         """File descriptors to ``select`` on for readability (may change over time)."""
         return []
 
+    def forget(self, peer: Peer) -> None:
+        """Drop a learned ``peer`` from :attr:`peers` until it is heard again (a listening
+        datagram link's clients; configured peers are never dropped: nothing to do)."""
+        return None
+
     def fileno(self) -> int:
         """The single file descriptor of this transport, for ``select``.
 
@@ -264,6 +269,10 @@ class UdpTransport(Transport):
     def add_peer(self, peer: Peer) -> None:
         """Make ``peer`` (a socket address tuple) a send target before it has spoken (udpin)."""
         self._touch(peer)
+
+    def forget(self, peer: Peer) -> None:
+        if self.listen:
+            self._peers.pop(peer, None)
 
     def filenos(self) -> list[int]:
         return [] if self._closed else [self._sock.fileno()]

@@ -178,17 +178,16 @@ def companion_mode(controller: str, mode: str) -> str:
 def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str = "motors",
                 seed: int | None = None, realtime: bool = False,
                 scenario_start_s: float = SCENARIO_START_S, timeout_s: float | None = None,
-                gcs_url: str | None = None, bridge_loss: float = 0.0,
+                gcs_url: str | None = None,
                 link: LinkImpairment | None = None, link_direction: str = "both",
                 link_seed: int = 1, companion_args: tuple[str, ...] = (),
                 rt_priority: int | None = None) -> MavlinkRun:
     """Fly ``scenario`` with ``controller`` through the three processes; the run folder
     ``folder`` gets every process's log, the .tlog, the truth and companion CSVs.
-    ``bridge_loss``: probability that the bridge drops a packet it forwards (each way,
-    seeded), for degraded-link runs. ``link``: loss, duplicates, reordering, latency and
-    jitter the bridge injects on the companion's path (``link_direction``, seeded with
-    ``link_seed``; :func:`link_impairment_args`); wall-clock delays act in simulated time
-    only with ``realtime``. ``companion_args``: extra ``companion`` options (e.g. its link
+    ``link``: loss, duplicates, reordering, latency and jitter the bridge injects on the
+    companion's path (``link_direction``, seeded with ``link_seed``;
+    :func:`link_impairment_args`); wall-clock delays act in simulated time only with
+    ``realtime``. ``companion_args``: extra ``companion`` options (e.g. its link
     health thresholds). ``rt_priority``: the three processes under SCHED_FIFO at this
     priority (``--rt-priority``; needs root or CAP_SYS_NICE)."""
     if controller not in ("ndob", "pid"):
@@ -214,8 +213,6 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
     bridge = [*_script("mavlink-bridge"), "--autopilot", f"udpin://127.0.0.1:{p_onboard}",
               "--endpoint", f"companion=udpin://127.0.0.1:{p_comp}",
               "--stats-file", str(folder / "bridge_stats.json")]
-    if bridge_loss > 0.0:
-        bridge += ["--loss", f"{bridge_loss:g}", "--seed", "1"]
     if link is not None:
         bridge += link_impairment_args(link, link_direction, link_seed)
     if realtime or gcs_url:

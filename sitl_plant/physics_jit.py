@@ -113,19 +113,21 @@ def _step_py(inp: np.ndarray, eff: np.ndarray, par: np.ndarray, h: float,
     hh = 0.5 * h
 
     # The same derivative as physics._make_derivative, written out for the four stages.
-    ax_ = np.empty(4)
-    ay_ = np.empty(4)
-    az_ = np.empty(4)
-    ew_ = np.empty(4)
-    ex_ = np.empty(4)
-    ey_ = np.empty(4)
-    ez_ = np.empty(4)
-    bx_ = np.empty(4)
-    by_ = np.empty(4)
-    bz_ = np.empty(4)
-    svx = np.empty(4)
-    svy = np.empty(4)
-    svz = np.empty(4)
+    # stage values (v̇, q̇, ω̇ and the stage velocity) × 4 stages: one allocation, row views
+    stg = np.empty((13, 4))
+    ax_ = stg[0]
+    ay_ = stg[1]
+    az_ = stg[2]
+    ew_ = stg[3]
+    ex_ = stg[4]
+    ey_ = stg[5]
+    ez_ = stg[6]
+    bx_ = stg[7]
+    by_ = stg[8]
+    bz_ = stg[9]
+    svx = stg[10]
+    svy = stg[11]
+    svz = stg[12]
     sv_x, sv_y, sv_z = vx, vy, vz
     sq_w, sq_x, sq_y, sq_z = qw, qx, qy, qz
     so_x, so_y, so_z = wx, wy, wz

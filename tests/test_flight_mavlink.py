@@ -23,6 +23,7 @@ from netutil import kill_groups, start_logged
 from pymavlink import mavutil
 
 from companion.flightlog import read_flight_log
+from mavlink_bridge.transport import LinkImpairment
 from sitl_plant.flight import fly_mavlink, free_udp_ports
 from sitl_plant.runner import run_inproc
 from sitl_plant.scenario import SCENARIO_DIR, load_scenario
@@ -115,8 +116,8 @@ def test_attitude_mode_through_a_lossy_bridge(tmp_path):
     packets lost each way in the bridge (the lockstep answers get through by retries of the
     plant's tick)."""
     sc = load_scenario(short_scenario(tmp_path, duration_s=4.0))
-    run = fly_mavlink(sc, "ndob", tmp_path / "att", mode="attitude", bridge_loss=0.1,
-                      scenario_start_s=QUICK_START_S)
+    run = fly_mavlink(sc, "ndob", tmp_path / "att", mode="attitude",
+                      link=LinkImpairment(loss=0.1), scenario_start_s=QUICK_START_S)
     assert run.mode == "attitude"
     assert run.metrics.max_pos_error_m < 0.5
     phases, log = read_flight_log(tmp_path / "att" / "companion.csv")

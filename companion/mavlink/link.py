@@ -507,6 +507,21 @@ class CompanionLink:
     def send(self, msg: Any) -> None:
         self.conn.send(msg)
 
+    def _is_new(self, kind: str, time_s: float) -> bool:
+        """A sample of ``kind`` at autopilot time ``time_s`` is taken: newer than the last
+        one taken, or so much older that the autopilot restarted (else it is stale: a
+        duplicate or a late, reordered datagram)."""
+        last = self._last_time.get(kind)
+        return last is None or time_s > last or time_s < last - _REBOOT_JUMP_S
+
+    def brings_new_attitude(self, rm: ReceivedMessage) -> bool:
+        """``rm`` is an ATTITUDE from the autopilot that :meth:`poll` will take as new (the
+        real-time loop steps on these; a stale one must not add a step)."""
+        msg = rm.msg
+        return (msg.get_msgId() == _ID_ATTITUDE
+                and (rm.system_id, rm.component_id) == self.target
+                and self._is_new("attitude", msg.time_boot_ms / 1e3))
+
     def begin_cycle(self) -> None:
         """Timing hooks only: the cycle starts now (the caller is about to read and decode
         what arrived and pass it to :meth:`poll` as ``received``)."""
@@ -627,14 +642,13 @@ class CompanionLink:
             return
         kind = _KIND[type(sample)]
         last = self._last_time.get(kind)
+        if not self._is_new(kind, sample.time_s):
+            self.stats.rejected[f"{kind}: {SampleReject.STALE.value}"] += 1
+            return
         if last is not None and sample.time_s <= last:
-            if sample.time_s < last - _REBOOT_JUMP_S:
-                self.stats.clock_resets += 1
-                self._log(f"{kind} clock went back {last - sample.time_s:.3f} s: "
-                          "autopilot restarted?")
-            else:
-                self.stats.rejected[f"{kind}: {SampleReject.STALE.value}"] += 1
-                return
+            self.stats.clock_resets += 1
+            self._log(f"{kind} clock went back {last - sample.time_s:.3f} s: "
+                      "autopilot restarted?")
         self._last_time[kind] = sample.time_s
         self._last_arrival[kind] = now_s
         if kind == "attitude":
