@@ -106,6 +106,14 @@ def main() -> int:
     ap.add_argument("--controller", default="ndob", choices=("ndob", "pid"))
     ap.add_argument("--mode", default="motors", choices=flight.MODES)
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: temporary)")
+    ap.add_argument("--direct", action="store_true",
+                    help="the companion on the plant's onboard link (no bridge in the chain)")
+    ap.add_argument("--pin", choices=("split", "one"), default=None,
+                    help="split: the plant on CPU 0, the companion and the bridge on CPU 1; "
+                         "one: every process on CPU 1")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                    help="the processes under SCHED_FIFO at N, with the CPU latency request "
+                         "(mavlink_bridge/sched.py; needs root)")
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
     out = args.out or Path(tempfile.mkdtemp(prefix="lockstep_factor_"))
@@ -116,13 +124,17 @@ def main() -> int:
     def _start(self, name, argv):  # record each process's pid for the sampler
         p = start(self, name, argv)
         sampler.pids[name] = p.pid
+        if args.pin and len(os.sched_getaffinity(0)) >= 2:
+            os.sched_setaffinity(p.pid, {0} if name == "plant" and args.pin == "split"
+                                 else {1})
         return p
 
     flight._Processes.start = _start  # type: ignore[method-assign]
     sampler.start()
     t0 = time.perf_counter()
     try:
-        run = flight.fly_mavlink(sc, args.controller, folder, mode=args.mode)
+        run = flight.fly_mavlink(sc, args.controller, folder, mode=args.mode,
+                                 direct=args.direct, rt_priority=args.rt_priority)
     finally:
         sampler.stop()
         flight._Processes.start = start  # type: ignore[method-assign]
@@ -146,7 +158,10 @@ def main() -> int:
     w_fly0, w_fly1 = wall_at(t_start), wall_at(t_end)
     whole = t_end / (w_fly1 - w_clock)
     fly = sc.run.duration_s / (w_fly1 - w_fly0)
-    print(f"{args.scenario}/{args.controller} ({run.mode}) over MAVLink, lockstep; "
+    print(f"{args.scenario}/{args.controller} ({run.mode}) over MAVLink, lockstep, "
+          f"{'companion on the plant directly' if args.direct else 'through the bridge'}"
+          f"{f', pinned ({args.pin})' if args.pin else ''}"
+          f"{f', SCHED_FIFO {args.rt_priority}' if args.rt_priority else ''}; "
           f"run folder {folder}")
     print(f"fly_mavlink wall {wall_total:.2f} s (with start-up, log join and metrics)")
     print(f"whole flight: {t_end:.1f} sim s in {w_fly1 - w_clock:.2f} wall s = {whole:.2f}x "
@@ -154,6 +169,8 @@ def main() -> int:
     print(f"FLY part:     {sc.run.duration_s:.1f} sim s in {w_fly1 - w_fly0:.2f} wall s = "
           f"{fly:.2f}x real time")
     for name in ("plant", "bridge", "companion"):
+        if name not in sampler.pids:
+            continue
         c = sampler.cpu.get(name, float("nan"))
         print(f"  {name:9s} CPU {c:6.2f} s = {c / (w_fly1 - w_clock) * 100:5.1f} % of the "
               f"flight's wall time, {c / t_end * 1e3:6.1f} ms CPU per sim s "

@@ -94,6 +94,49 @@ class ProcSampler:
         return (s[-1][1] - s[0][1]) / (s[-1][0] - s[0][0]) * 100.0, max(x[2] for x in s)
 
 
+class StealSampler:
+    """The machine's steal time (/proc/stat, jiffies: time the hypervisor ran something else
+    on our virtual CPUs) against CLOCK_MONOTONIC, sampled every 2 ms: is a pause of the loop
+    a pause of the whole virtual machine?"""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def steal_jiffies() -> int | None:
+        try:
+            with open("/proc/stat", "rb") as fh:
+                fields = fh.readline().split()
+        except OSError:
+            return None
+        return int(fields[8]) if len(fields) > 8 else None
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.002):
+            s = self.steal_jiffies()
+            if s is not None:
+                self.samples.append((time.monotonic(), s))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def stolen_s(self, t0: float, t1: float) -> float:
+        """Steal time (s, all CPUs) counted between the samples around [t0, t1]."""
+        if len(self.samples) < 2:
+            return float("nan")
+        t = np.array([s[0] for s in self.samples])
+        j = np.array([s[1] for s in self.samples])
+        i0 = max(int(np.searchsorted(t, t0)) - 1, 0)
+        i1 = min(int(np.searchsorted(t, t1)), len(t) - 1)
+        return float(j[i1] - j[i0]) / CLK_TCK
+
+
 def _read(path: Path) -> list[list[str]]:
     return [line.split(",") for line in path.read_text().splitlines() if line]
 
@@ -108,6 +151,8 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: temporary)")
     ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
                     help="run the three processes under SCHED_FIFO at priority N")
+    ap.add_argument("--direct", action="store_true",
+                    help="the companion on the plant's onboard link (no bridge in its path)")
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
     out = args.out or Path(tempfile.mkdtemp(prefix="realtime_loop_"))
@@ -125,14 +170,17 @@ def main() -> int:
     old_env = os.environ.get(TIMING_ENV)
     os.environ[TIMING_ENV] = str(folder)
     sampler.start()
+    steal = StealSampler()
+    steal.start()
     run = None
     try:
         run = flight.fly_mavlink(sc, "ndob", folder, realtime=True,
-                                 rt_priority=args.rt_priority)
+                                 rt_priority=args.rt_priority, direct=args.direct)
     except flight.FlightError as exc:  # the timing rows are still worth reading
         print(f"the flight failed: {str(exc).splitlines()[0]}")
     finally:
         sampler.stop()
+        steal.stop()
         flight._Processes.start = start  # type: ignore[method-assign]
         if old_env is None:
             del os.environ[TIMING_ENV]
@@ -169,6 +217,9 @@ def main() -> int:
     fresh = np.diff(np.searchsorted(rw, st))
     n_steps = fresh.size
     dropped = int(np.sum(fresh == 0))
+    # each dropped step: was the virtual machine's CPU stolen in the 50 ms before it?
+    drop_t = st[1:][fresh == 0]
+    in_steal = sum(1 for t in drop_t if steal.stolen_s(t - 0.05, t) > 0.0)
     cw = comp[(comp[:, 2] >= w0) & (comp[:, 2] <= w1)]
     period = sc.control_dt_s
     gaps = np.diff(cw[:, 2])
@@ -179,7 +230,10 @@ def main() -> int:
     cpu_p, rss_p = sampler.window("plant", w0, w1)
     cpu_b, rss_b = sampler.window("bridge", w0, w1)
     per10k = 10000.0 / max(n_steps, 1)
-    print(f"{args.scenario}/ndob (motors) over MAVLink in real time; run folder {folder}")
+    print(f"{args.scenario}/ndob (motors) over MAVLink in real time, "
+          f"{'companion on the plant directly' if args.direct else 'through the bridge'}"
+          f"{f', SCHED_FIFO {args.rt_priority}' if args.rt_priority else ''}; "
+          f"run folder {folder}")
     print(f"window {w1 - w0:.1f} s wall: {n_steps} plant steps, {cw.shape[0]} companion "
           f"setpoints, {lr.size} matched")
     print(f"latency sample published → command sent by the companion (ms): "
@@ -189,6 +243,9 @@ def main() -> int:
     print(f"plant steps without a new command: {dropped} ({dropped * per10k:.1f} per 10 000); "
           f"companion cycles late (> 1.5 periods): {late_c} "
           f"({late_c * 10000.0 / max(gaps.size, 1):.1f} per 10 000)")
+    print(f"steal time (the hypervisor ran something else on this VM's CPUs) in the window: "
+          f"{steal.stolen_s(w0, w1) * 1e3:.0f} ms; dropped steps with steal in the 50 ms "
+          f"before them: {in_steal} of {dropped}")
     print(f"plant step period (ms): p50 {pct(step_gap, 50):.3f}  p99 {pct(step_gap, 99):.3f}  "
           f"max {np.max(step_gap):.3f}")
     print(f"companion cycle (receive+decode, EKF, control, encode+send) (µs): "

@@ -47,11 +47,13 @@ def main() -> int:
         ("rotorpy_anchor", []),
         ("batch_throughput", ["--full"] if args.full else []),
         ("lockstep_factor", []),
+        ("lockstep_factor", ["--direct"]),
         ("realtime_loop", rt),
+        ("realtime_loop", [*rt, "--direct"]),
     ]
     failed = []
     for name, extra in plan:
-        path = out / f"{name}.txt"
+        path = out / f"{name}{''.join('_' + a.lstrip('-') for a in extra if a == '--direct')}.txt"
         cmd = [sys.executable, str(HERE / f"{name}.py"), *extra]
         print(f"\n=== {name}: {' '.join(cmd[1:])} (load {_load()})", flush=True)
         t0 = time.monotonic()

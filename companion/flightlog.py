@@ -34,23 +34,27 @@ class CsvRows:
     """Append-only CSV of float rows (``comment`` lines first, then the header), each row
     handed to the file in one write (:class:`companion.fileio.AppendLog`: by a background
     thread, so the caller's loop never waits on the disk), so that a reader sees whole rows
-    only."""
+    only. ``background=False`` writes in the caller's thread (lockstep: no thread hand-over
+    per row, and a disk stall only slows simulated time down)."""
 
-    def __init__(self, path: Path, columns: tuple[str, ...], comment: str = "") -> None:
+    def __init__(self, path: Path, columns: tuple[str, ...], comment: str = "", *,
+                 background: bool = True) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.columns = columns
         head = "".join(f"# {line}\n" for line in comment.splitlines())
         self._log: AppendLog | None = AppendLog(
-            path, head=(head + ",".join(columns) + "\n").encode("ascii"))
+            path, head=(head + ",".join(columns) + "\n").encode("ascii"), background=background)
         self.rows = 0
+        self._fmt = ",".join(["%.9g"] * len(columns)) + "\n"
 
     def write(self, values: tuple[float, ...] | list[float]) -> None:
         if self._log is None:
             return
         if len(values) != len(self.columns):
             raise ValueError(f"{self.path}: {len(values)} values for {len(self.columns)} columns")
-        self._log.write((",".join(f"{float(v):.9g}" for v in values) + "\n").encode("ascii"))
+        # one %-format for the whole row (a third faster than a join over f-strings)
+        self._log.write((self._fmt % tuple(values)).encode("ascii"))
         self._log.flush()
         self.rows += 1
 
@@ -81,8 +85,8 @@ def read_csv_rows(path: Path, columns: tuple[str, ...] | None = None
 class FlightLog(CsvRows):
     """The companion's log: :data:`COLUMNS` (``phase`` is the index in ``phases``)."""
 
-    def __init__(self, path: Path, phases: tuple[str, ...]) -> None:
-        super().__init__(path, COLUMNS, "phases: " + ",".join(phases))
+    def __init__(self, path: Path, phases: tuple[str, ...], *, background: bool = True) -> None:
+        super().__init__(path, COLUMNS, "phases: " + ",".join(phases), background=background)
 
     def step(self, t_s: float, phase: int, t_traj_s: float | None, ref: TrajectoryPoint,
              est: StateEstimate, euler_sp_rad: np.ndarray | None, thrust_n: float,

@@ -51,7 +51,7 @@ from companion.control.ndob import (
     thrust_vector_to_attitude,
 )
 from companion.control.pid import PidController, PidGains, PidState, pid_cascade_step
-from companion.estimation.ekf import EkfConfig, EkfState, ekf_init, ekf_step
+from companion.estimation.ekf import EkfConfig, EkfState, ekf_init, ekf_step, warm_up
 from companion.flightlog import FlightLog
 from companion.flightplan import load_flight_plan
 from companion.geo import GeoPoint, MapProjection
@@ -96,7 +96,12 @@ from mavlink_bridge.cli import (
 )
 from mavlink_bridge.connection import ReceivedMessage
 from mavlink_bridge.params import ParamServer, ParamTable
-from mavlink_bridge.sched import add_rt_arguments, apply_rt_priority, freeze_startup_objects
+from mavlink_bridge.sched import (
+    add_rt_arguments,
+    apply_rt_priority,
+    freeze_startup_objects,
+    hold_cpu_latency,
+)
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 
@@ -173,14 +178,16 @@ class Companion:
     (default monotonic; the simulation clock in lockstep); ``log`` gets one-line strings;
     ``log_path``: the flight log CSV (:mod:`companion.flightlog`), written as it goes;
     ``signing`` / ``allow_sources``: MAVLink 2 signing and the command allow-list of the link
-    (:mod:`mavlink_bridge.signing`)."""
+    (:mod:`mavlink_bridge.signing`); ``log_thread``: the flight log is written by a background
+    thread (``False``: in the loop, for lockstep)."""
 
     def __init__(self, transport: Transport, config: CompanionConfig = CompanionConfig(), *,
                  clock: Callable[[], float] | None = None,
                  log: Callable[[str], None] | None = None,
                  log_path: Path | None = None,
                  signing: SigningConfig | None = None,
-                 allow_sources: SourceAllowList | None = None) -> None:
+                 allow_sources: SourceAllowList | None = None,
+                 log_thread: bool = True) -> None:
         self.config = config
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
@@ -234,7 +241,9 @@ class Companion:
         self._mission_dl: MissionDownload | None = None
         self._origin: GeoPoint | None = None
         self._origin_asked_s = -math.inf
-        self.flight_log = FlightLog(log_path, _PHASES) if log_path is not None else None
+        self.flight_log = FlightLog(log_path, _PHASES, background=log_thread) \
+            if log_path is not None else None
+        warm_up()  # the compiled EKF step now, not in a lockstep step (the plant waits 3 s)
         # link health: TIMESYNC round trips, sample loss and gaps (degraded → Hold)
         lh = config.link_health
         self.health = LinkHealthMonitor(lh) if lh is not None else None
@@ -656,6 +665,7 @@ class Companion:
         target = self.link.target
         buf: list[ReceivedMessage] = []
         last_tick: float | None = None
+        first_tick: float | None = None
         last_wall = wall()
         next_free = -math.inf
         next_hello = -math.inf
@@ -698,7 +708,15 @@ class Companion:
                         self._tick_s = max(t, self._tick_s)
                         self.step(self._tick_s, buf)
                         buf = []
+                        if last_tick is None:
+                            first_tick = t
                         last_tick = t
+                    elif t == first_tick:
+                        # the first tick again, after the plant's first step: what came
+                        # meanwhile may include what the plant sent while waiting for our
+                        # first answer (a resent tick, a wall-clock heartbeat), whose arrival
+                        # after our first step depends on timing: not heard either
+                        buf = []
                     for ts1 in dict.fromkeys(ticks):
                         conn.send(M.MAVLink_timesync_message(
                             max(1, round(self._tick_s * 1e9)), ts1))
@@ -842,6 +860,9 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError:
             transport.close()
             raise
+        if args.lockstep and args.rt_priority is None:
+            # lockstep hands over to the plant at every step: keep the CPUs out of deep idle
+            sched += ", " + hold_cpu_latency()
     except (ConfigError, TransportError, ValueError) as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return 2
@@ -858,7 +879,8 @@ def main(argv: list[str] | None = None) -> int:
             # --reconnect: a fresh Companion per session on the same transport (a restarted
             # autopilot is a new flight: streams, parameters, OFFBOARD and arming again)
             comp = Companion(transport, cfg, log_path=_session_log(args.log, session),
-                             signing=sec.signing, allow_sources=sec.allow_sources)
+                             signing=sec.signing, allow_sources=sec.allow_sources,
+                             log_thread=not args.lockstep)
             comp._log(f"companion: {args.connect}, mode {cfg.mode}, controller "
                       f"{cfg.controller}, trajectory {args.trajectory}"
                       + (", lockstep" if args.lockstep else "")

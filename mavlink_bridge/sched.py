@@ -43,17 +43,19 @@ def apply_rt_priority(priority: int | None) -> str:
                           "root or CAP_SYS_NICE") from None
     except OSError as exc:
         raise ConfigError(f"--rt-priority {priority}: {exc.strerror}") from None
-    return f"SCHED_FIFO priority {priority}, " + _hold_cpu_latency()
+    return f"SCHED_FIFO priority {priority}, " + hold_cpu_latency()
 
 
 _qos_fd: int | None = None  # held open for the process's life: the request lasts while open
 
 
-def _hold_cpu_latency() -> str:
+def hold_cpu_latency() -> str:
     """Ask the kernel (PM QoS, /dev/cpu_dma_latency, as cyclictest does) to keep the CPUs out
-    of idle states slower than 0 µs to leave: on an idle machine the first wake-up after a
-    deep sleep cost the 250 Hz loop more than 1 ms at p99 (docs/performance.md). Best effort:
-    without the device or the right, the priority alone applies."""
+    of idle states slower than 0 µs to leave, for the rest of the process's life: on an idle
+    machine the first wake-up after a deep sleep cost the 250 Hz loop more than 1 ms at p99,
+    and a lockstep chain, which hands over between processes at every step, ran 1.4× slower
+    (docs/performance.md). Best effort: without the device or the right, nothing changes.
+    Returns a short description for the start-up log line."""
     global _qos_fd
     if _qos_fd is not None:
         return "CPU latency 0 µs"

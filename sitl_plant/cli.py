@@ -31,6 +31,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="MAVLink runs on the wall clock (not lockstep); the bridge also serves "
                         "a ground station on udp 14550 to watch")
+    p.add_argument("--companion-link", choices=("bridge", "direct"), default="bridge",
+                   help="MAVLink runs: the companion through mavlink-bridge (shared with the "
+                        "ground stations; default), or on the plant's onboard link itself, as "
+                        "MAVSDK on PX4 SITL's udp 14540 (faster lockstep; no --link-*)")
     lk = p.add_argument_group(
         "degraded companion link (MAVLink runs; injected by mavlink-bridge, seeded)")
     lk.add_argument("--link-loss", type=float, default=0.0, metavar="P",
@@ -92,6 +96,9 @@ def link_impairment_from_args(args: argparse.Namespace) -> Any:
         return None
     if args.inproc:
         raise ConfigError("--link-* options impair the MAVLink bridge: not with --inproc")
+    if args.companion_link == "direct":
+        raise ConfigError("--link-* options impair the MAVLink bridge: not with "
+                          "--companion-link direct")
     if (values["link_latency_ms"] or values["link_jitter_ms"]) and not args.realtime:
         raise ConfigError("--link-latency-ms / --link-jitter-ms need --realtime (in lockstep "
                           "the plant waits for the companion: wall-clock delays never reach "
@@ -108,9 +115,10 @@ def link_impairment_from_args(args: argparse.Namespace) -> Any:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.inproc and (args.realtime or args.mode != "motors"):
-        print("sitl-flight: --realtime and --mode are for MAVLink runs (without --inproc)",
-              file=sys.stderr)
+    if args.inproc and (args.realtime or args.mode != "motors"
+                        or args.companion_link != "bridge"):
+        print("sitl-flight: --realtime, --mode and --companion-link are for MAVLink runs "
+              "(without --inproc)", file=sys.stderr)
         return 2
     try:
         link = link_impairment_from_args(args)
@@ -215,7 +223,8 @@ def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out
             results[name] = fly_mavlink(scenario, name, out / name, mode=args.mode, seed=seed,
                                         realtime=args.realtime, link=link,
                                         link_direction=args.link_direction,
-                                        link_seed=args.link_seed)
+                                        link_seed=args.link_seed,
+                                        direct=args.companion_link == "direct")
         except FlightError as exc:
             print(f"sitl-flight: {name}: {exc}", file=sys.stderr)
             return 1

@@ -181,7 +181,7 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
                 gcs_url: str | None = None,
                 link: LinkImpairment | None = None, link_direction: str = "both",
                 link_seed: int = 1, companion_args: tuple[str, ...] = (),
-                rt_priority: int | None = None) -> MavlinkRun:
+                rt_priority: int | None = None, direct: bool = False) -> MavlinkRun:
     """Fly ``scenario`` with ``controller`` through the three processes; the run folder
     ``folder`` gets every process's log, the .tlog, the truth and companion CSVs.
     ``link``: loss, duplicates, reordering, latency and jitter the bridge injects on the
@@ -189,20 +189,31 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
     :func:`link_impairment_args`); wall-clock delays act in simulated time only with
     ``realtime``. ``companion_args``: extra ``companion`` options (e.g. its link
     health thresholds). ``rt_priority``: the three processes under SCHED_FIFO at this
-    priority (``--rt-priority``; needs root or CAP_SYS_NICE)."""
+    priority (``--rt-priority``; needs root or CAP_SYS_NICE). ``direct``: the companion on the
+    plant's onboard link itself, as PX4 SITL serves MAVSDK on its own MAVLink instance (udp
+    14540), with no bridge in its path; a ground station (``gcs_url``) gets the plant's GCS
+    link. No link impairment then (the bridge injects it)."""
     if controller not in ("ndob", "pid"):
         raise ValueError(f"controller {controller!r}: ndob or pid")
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: one of {', '.join(MODES)}")
+    if direct and link is not None:
+        raise ValueError("a link impairment needs the bridge in the companion's path "
+                         "(not direct)")
     folder.mkdir(parents=True, exist_ok=True)
     duration = scenario.run.duration_s
     wall0 = time.perf_counter()
     p_onboard, p_comp, p_gcs, p_api = free_udp_ports(4)
     source = scenario.source
     cmode = companion_mode(controller, mode)
-    plant = [*_script("sitl-plant"), "--scenario", source,
-             "--onboard", f"udpout://127.0.0.1:{p_onboard}",
-             "--gcs", f"udpout://127.0.0.1:{p_gcs}", "--api", f"udpout://127.0.0.1:{p_api}",
+    if direct:  # the plant sends to the companion's port (PX4 SITL → MAVSDK on 14540)
+        gcs = gcs_url or (GCS_URL if realtime else f"udpout://127.0.0.1:{p_gcs}")
+        links = ["--onboard", f"udpout://127.0.0.1:{p_comp}", "--gcs", gcs]
+    else:
+        links = ["--onboard", f"udpout://127.0.0.1:{p_onboard}",
+                 "--gcs", f"udpout://127.0.0.1:{p_gcs}"]
+    plant = [*_script("sitl-plant"), "--scenario", source, *links,
+             "--api", f"udpout://127.0.0.1:{p_api}",
              "--tlog", str(folder / "flight.tlog"), "--truth", str(folder / "truth.csv"),
              "--scenario-start", f"{scenario_start_s:g}", "--tuned-pid",
              "--duration", f"{scenario_start_s + duration + 5.0:g}"]
@@ -217,7 +228,8 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
         bridge += link_impairment_args(link, link_direction, link_seed)
     if realtime or gcs_url:
         bridge += ["--endpoint", f"gcs={gcs_url or GCS_URL}"]
-    comp = [*_script("companion"), "--connect", f"udpout://127.0.0.1:{p_comp}",
+    comp = [*_script("companion"),
+            "--connect", f"{'udpin' if direct else 'udpout'}://127.0.0.1:{p_comp}",
             "--mode", cmode, "--controller", "ndob" if controller == "ndob" else "pid",
             "--trajectory", source,
             "--start-at", f"{scenario_start_s:g}", "--duration", f"{duration:g}",
@@ -233,21 +245,27 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
     if rt_priority is not None:
         for cmd in (plant, bridge, comp):
             cmd += ["--rt-priority", str(rt_priority)]
+    servers = ("plant",) if direct else ("plant", "bridge")
     procs = _Processes(folder)
     if timeout_s is None:
         # lockstep runs faster than real time; real time takes what it takes, plus margin
         timeout_s = 600.0 if not realtime else scenario_start_s + duration + 60.0
     try:
-        procs.start("plant", plant)
-        procs.start("bridge", bridge)
-        time.sleep(0.2)
-        procs.check_alive("plant", "bridge")
-        c = procs.start("companion", comp)
+        if direct:
+            c = procs.start("companion", comp)  # listening before the plant sends
+            time.sleep(0.2)
+            procs.start("plant", plant)
+        else:
+            procs.start("plant", plant)
+            procs.start("bridge", bridge)
+            time.sleep(0.2)
+            procs.check_alive(*servers)
+            c = procs.start("companion", comp)
         deadline = time.monotonic() + timeout_s
         while c.poll() is None:
             if time.monotonic() > deadline:
                 raise FlightError(f"companion did not finish within {timeout_s:g} s wall")
-            procs.check_alive("plant", "bridge")
+            procs.check_alive(*servers)
             time.sleep(0.05)
     finally:
         codes = procs.stop_all()

@@ -383,7 +383,13 @@ class Plant:
         par[pj.P_GROUND_Z] = math.nan if self._ground_z_m is None else self._ground_z_m
         eff = np.ascontiguousarray(self._eff.T)  # (n, 4)
         out = np.empty(1 + 13 + self._n + 12)
-        return pj.kernel(), par, eff, out, self._n
+        kern = pj.kernel()
+        # Compile (or load from the disk cache) now, not in the first step: a lockstep peer
+        # or a real-time loop must not wait seconds for it.
+        rest = np.zeros(13 + 2 * self._n + 12)
+        rest[6] = 1.0  # q_w (state p, v, q, ω): a valid state at rest
+        kern(rest, eff, par, 1e-3, out)
+        return kern, par, eff, out, self._n
 
     def _flat_step_py(self, y0: list[float], w0: list[float], checked_cmd: tuple,
                       checked_ext: tuple, dt_s: float) -> tuple[list[float], list[float],

@@ -165,6 +165,11 @@ class UnlimitedAllocator:
     def __post_init__(self) -> None:
         object.__setattr__(self, "_pinv", np.linalg.pinv(np.asarray(self.effectiveness, float)))
 
+    @property
+    def pinv(self) -> np.ndarray:
+        """M† (N×4)."""
+        return self._pinv
+
     def allocate(self, thrust_n: float, torque_frd_nm: np.ndarray) -> Allocation:
         tx, ty, tz = _floats3(torque_frd_nm)
         f = float(thrust_n)

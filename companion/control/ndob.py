@@ -18,6 +18,10 @@ The observers are fed what the actuators really produce (``NDOB_OBS_FEED = 1``):
 and torque of the allocated, clipped rotor speeds after the companion's motor-lag model, the
 thrust vector pointed along the *measured* body z axis. ``0`` feeds the commanded u and τ
 (the paper's reading), kept for comparison (see docs/theory.md).
+
+:meth:`NdobController.step` runs the whole cascade in one compiled call
+(companion/control/ndob_jit.py) unless ``compiled=False``; the Python functions here are the
+reference it is tested against.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from companion.control import ndob_jit as _nj
 from companion.control.allocation import Allocator, MotorModel, UnlimitedAllocator
 from companion.control.base import ControlOutput, require_finite
 from companion.control.vehicle import VehicleModel
@@ -408,9 +413,44 @@ class NdobState:
     torque_requested_frd_nm: np.ndarray  # (3,) the torque law's output of the last step
 
 
+# Slices of the compiled kernel's output (ndob_jit's layout) for the new state's arrays.
+_O_HEAD = slice(0, _nj.O_FACH + 1)  # status, f, realised f, achieved f
+_O_ZP = slice(_nj.O_ZP, _nj.O_ZP + 3)
+_O_V = slice(_nj.O_V, _nj.O_V + 3)
+_O_U = slice(_nj.O_U, _nj.O_U + 3)
+_O_ZE = slice(_nj.O_ZE, _nj.O_ZE + 3)
+_O_W = slice(_nj.O_W, _nj.O_W + 3)
+_O_CF = slice(_nj.O_CF, _nj.O_CF + 9)
+_O_TAU = slice(_nj.O_TAU, _nj.O_TAU + 3)
+_O_TQA = slice(_nj.O_TQA, _nj.O_TQA + 3)
+_O_TQACH = slice(_nj.O_TQACH, _nj.O_TQACH + 3)
+_O_EUL = slice(_nj.O_EUL, _nj.O_EUL + 3)
+_O_DP = slice(_nj.O_DP, _nj.O_DP + 3)
+_O_DETA = slice(_nj.O_DETA, _nj.O_DETA + 3)
+
+
+def _as_kernel_args(args: tuple) -> tuple:
+    """The compiled step's arguments as its signature wants them: fresh C-contiguous float64
+    arrays (1-D; cf_x, the 7th, 2-D)."""
+    try:
+        vecs = [np.array(a, dtype=np.float64, order="C") for a in args[1:10]]
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"ndob.step: state arrays must be float vectors: {e}") from e
+    if vecs[5].ndim != 2 or any(v.ndim != 1 for i, v in enumerate(vecs) if i != 5):
+        raise ValueError("ndob.step: expected (3,) vectors, cf_x (3, 3) and (N,) rotor speeds")
+    return (args[0], *vecs, args[10])
+
+
 @dataclass(frozen=True)
 class NdobController:
-    """Steps 1–4 of §2.3: position NDO + law, η_d and f, attitude NDO + law, allocation."""
+    """Steps 1–4 of §2.3: position NDO + law, η_d and f, attitude NDO + law, allocation.
+
+    ``compiled`` (default): :meth:`step` runs as one numba kernel (companion/control/
+    ndob_jit.py, the same arithmetic in the same order: ≤ 1e-13 apart); ``False``, or
+    an allocator other than :class:`Allocator` / :class:`UnlimitedAllocator`: the Python path,
+    the reference. Either way each step returns new arrays (the compiled path: views of one
+    fresh buffer), never shared with an earlier state.
+    """
 
     gains: NdobGains
     vehicle: VehicleModel
@@ -418,6 +458,7 @@ class NdobController:
     motor: MotorModel
     dt_s: float
     name: str = "ndob"
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(
@@ -426,6 +467,36 @@ class NdobController:
         object.__setattr__(self, "_k_dt", (float(self.dt_s), self._consts(float(self.dt_s))))
         eff = getattr(self.allocator, "effectiveness", None)  # M, for the realised wrench
         object.__setattr__(self, "_eff", eff if isinstance(eff, np.ndarray) else None)
+        object.__setattr__(self, "_jit", self._jit_setup() if self.compiled else None)
+
+    @property
+    def is_compiled(self) -> bool:
+        """True when :meth:`step` runs the compiled kernel."""
+        return self._jit is not None
+
+    def _jit_setup(self) -> tuple | None:
+        """(dt, par, lag-free, ω and predicted-ω output slices), or None when only the
+        Python path knows the allocator. Compiles (or loads) the kernel now, not in a step."""
+        if type(self.allocator) not in (Allocator, UnlimitedAllocator) or self._eff is None:
+            return None
+        _nj.kernel()
+        n = int(self._eff.shape[1])
+        o = _nj.O_OMEGA
+        return (self._k_dt[0], self._jit_par(self._k_dt[1]), self.motor.instantaneous,
+                slice(o, o + n), slice(o + n, o + 2 * n))
+
+    def _jit_par(self, consts: tuple) -> np.ndarray:
+        """The kernel's constant vector for the :meth:`_consts` of one dt."""
+        al = self.allocator
+        kpos, katt, lag = consts
+        if type(al) is UnlimitedAllocator:
+            share = lo = hi = 0.0
+        else:  # as Allocator.__post_init__ computes them
+            share = float(al.pinv[0, 0])
+            lo, hi = float(al.omega_min_rad_s) ** 2, float(al.omega_max_rad_s) ** 2
+        return _nj.pack_constants(self._eff.shape[1], type(al) is UnlimitedAllocator,
+                                  self.gains.obs_feed, kpos, katt, self.cmd_filter._fk, lag,
+                                  share, lo, hi, al.pinv, self._eff)
 
     def _consts(self, dt: float) -> tuple:
         """Per-dt constants: position, attitude, motor-lag coefficients (full and half step)."""
@@ -451,6 +522,66 @@ class NdobController:
     def step(
         self, state: NdobState, est: StateEstimate, ref: TrajectoryPoint, dt_s: float
     ) -> tuple[NdobState, ControlOutput]:
+        """One control step of ``dt_s`` s: the new state and the rotor commands."""
+        jit = self._jit
+        if jit is None:
+            return self._step_py(state, est, ref, dt_s)
+        dt0, par, lagless, s_omega, s_pred = jit
+        dt = float(dt_s)
+        if dt != dt0:  # as the Python path: inputs checked before the constants are built
+            self._check_finite(est, ref, dt_s)
+            par = self._jit_par(self._consts(dt))
+        pst, att = state.pos, state.att
+        # The estimate and reference packed (ndob_jit's E_* layout): one conversion of
+        # whatever they are; the state's arrays (made here) go as they are.
+        e = np.concatenate((est.pos_ned_m, est.vel_ned_m_s, est.euler_rad, est.omega_frd_rad_s,
+                            ref.pos_ned_m, ref.vel_ned_m_s, ref.acc_ned_m_s2,
+                            (ref.yaw_rad, dt, state.thrust_applied_n)), dtype=np.float64)
+        args = (e, pst.z_p, pst.vel_prev_ned_m_s, pst.u_prev_ned_n, att.z_eta,
+                att.omega_prev_frd_rad_s, att.cf_x, state.torque_applied_frd_nm,
+                state.torque_requested_frd_nm, state.rotor_omega_pred_rad_s, par)
+        kern = _nj.kernel()
+        try:
+            out = kern(*args)
+        except TypeError:  # a state array not C-contiguous writable float64: convert (slow)
+            out = kern(*_as_kernel_args(args))
+        status, f, f_applied, f_achieved = out[_O_HEAD].tolist()
+        if status != _nj.ST_OK:
+            if status == _nj.ST_SHAPE:
+                raise ValueError("ndob.step: expected (3,) vectors, cf_x (3, 3) and "
+                                 f"{s_omega.stop - s_omega.start} rotor speeds")
+            # the one-sum test failed: name the culprit (or it was only an overflow)
+            self._check_finite(est, ref, dt_s)
+        tau = out[_O_TAU]
+        omega = out[s_omega]
+        achieved = WrenchCommand(f_achieved, out[_O_TQACH])
+        if lagless:  # as the Python path: the realised wrench is the achieved one
+            rotor_pred, tq_applied = omega, achieved.torque_frd_nm
+        else:
+            rotor_pred, tq_applied = out[s_pred], out[_O_TQA]
+        new_state = NdobState(
+            PositionLoopState(out[_O_ZP], out[_O_V], out[_O_U]),
+            AttitudeLoopState(out[_O_ZE], out[_O_W], out[_O_CF].reshape(3, 3)),
+            rotor_pred, f_applied, tq_applied, tau,
+        )
+        return new_state, ControlOutput(
+            command=ActuatorCommand(omega, achieved),
+            requested=WrenchCommand(f, tau),
+            euler_sp_rad=out[_O_EUL],
+            d_p_hat_m_s2=out[_O_DP],
+            d_eta_hat_rad_s2=out[_O_DETA],
+        )
+
+    @staticmethod
+    def _check_finite(est: StateEstimate, ref: TrajectoryPoint, dt_s: float) -> None:
+        require_finite("ndob.step", est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
+                       est.omega_frd_rad_s, ref.pos_ned_m, ref.vel_ned_m_s, ref.acc_ned_m_s2,
+                       ref.yaw_rad, dt_s)
+
+    def _step_py(
+        self, state: NdobState, est: StateEstimate, ref: TrajectoryPoint, dt_s: float
+    ) -> tuple[NdobState, ControlOutput]:
+        """:meth:`step` in Python: the reference of the compiled kernel."""
         p, v = _f3(est.pos_ned_m), _f3(est.vel_ned_m_s)
         eta, w = _f3(est.euler_rad), _f3(est.omega_frd_rad_s)
         rp, rv, ra = _f3(ref.pos_ned_m), _f3(ref.vel_ned_m_s), _f3(ref.acc_ned_m_s2)
@@ -460,9 +591,7 @@ class NdobController:
         if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2] + eta[0] + eta[1] + eta[2]
                              + w[0] + w[1] + w[2] + rp[0] + rp[1] + rp[2] + rv[0] + rv[1] + rv[2]
                              + ra[0] + ra[1] + ra[2] + yaw + dt):
-            require_finite("ndob.step", est.pos_ned_m, est.vel_ned_m_s, est.euler_rad,
-                           est.omega_frd_rad_s, ref.pos_ned_m, ref.vel_ned_m_s,
-                           ref.acc_ned_m_s2, ref.yaw_rad, dt_s)
+            self._check_finite(est, ref, dt_s)
         dt0, k = self._k_dt
         kpos, katt, lag = k if dt == dt0 else self._consts(dt)
         g = self.gains

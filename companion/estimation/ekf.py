@@ -56,6 +56,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.linalg.lapack import dposv as _dposv
 from scipy.stats import chi2
 
+from companion.estimation import ekf_jit as _jit
 from companion.geometry import GRAVITY_M_S2
 from companion.params import ParamGroup, param
 from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample, StateEstimate
@@ -541,6 +542,15 @@ def _imu_accel(s: ImuSample) -> np.ndarray | None:
     return np.array(a)
 
 
+def _ro_view(a: np.ndarray) -> np.ndarray:
+    """``a`` if read-only, else a read-only view of it."""
+    if not a.flags.writeable:
+        return a
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     a.flags.writeable = False
     return a
@@ -608,7 +618,8 @@ def ekf_init(
 
 
 def ekf_step(
-    state: EkfState, measurements: Sequence[Measurement], t_s: float, config: EkfConfig
+    state: EkfState, measurements: Sequence[Measurement], t_s: float, config: EkfConfig,
+    *, compiled: bool = True,
 ) -> tuple[EkfState, StateEstimate]:
     """Predict from ``state.time_s`` to ``t_s`` and apply the samples in ``measurements``.
 
@@ -621,6 +632,9 @@ def ekf_step(
 
     Pure function of its arguments: ``state`` is not modified and shares no writable array
     with the result. Raises ValueError if ``t_s`` is before ``state.time_s``.
+    ``compiled`` runs the prediction and the updates in one compiled call
+    (:mod:`companion.estimation.ekf_jit`, the same arithmetic); ``False`` runs the filterpy
+    path, the reference it is tested against.
     """
     dt_total = t_s - state.time_s
     if not dt_total >= -_TIME_SLACK_S:
@@ -648,12 +662,16 @@ def ekf_step(
     if n_imu:
         accel = _frozen(acc_sum / n_imu if n_imu > 1 else acc_sum)
 
+    n_sub = 0
     if dt_total > 0.0:
         n_sub = max(1, math.ceil(dt_total / config.max_dt_s - 1e-9))
         kf.set_dt(dt_total / n_sub)
-        for _ in range(n_sub):
-            kf.predict(u=accel)
     t_filter = max(float(t_s), state.time_s)
+    if compiled:
+        return _step_compiled(state, measurements, t_filter, config, kf, accel, n_sub,
+                              n_imu_rej)
+    for _ in range(n_sub):
+        kf.predict(u=accel)
 
     lat_comp = config.latency_comp == 1
     for m in measurements:
@@ -701,6 +719,83 @@ def ekf_step(
     )
     # state_estimate(new_state), inlined: x is read-only here
     return new_state, StateEstimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
+
+
+_NO_ROWS = np.zeros((0, _jit.N_MEAS_COLS))
+_NO_RES = np.zeros((0, 2))
+
+
+def _step_compiled(state: EkfState, measurements: Sequence[Measurement], t_filter: float,
+                   config: EkfConfig, kf: _Filter, accel: np.ndarray, n_sub: int,
+                   n_imu_rej: int) -> tuple[EkfState, StateEstimate]:
+    """The rest of :func:`ekf_step` through the compiled kernel: the same checks and counts,
+    the prediction and the updates in one call."""
+    n_att_ok, n_pos_ok = state.n_att_applied, state.n_pos_applied
+    n_att_rej, n_pos_rej = state.n_att_rejected, state.n_pos_rejected
+    n_att_gate, n_pos_gate = state.n_att_gated, state.n_pos_gated
+    nis_att, nis_pos = state.nis_att, state.nis_pos
+    lat_comp = config.latency_comp == 1
+    max_lat = config.max_latency_s
+    rows: list[list[float]] = []
+    for m in measurements:
+        if isinstance(m, AttitudeSample):
+            z = _attitude_values(m)
+            lat = t_filter - m.time_s
+            if z is None or lat < -_TIME_SLACK_S or lat > max_lat:
+                n_att_rej += 1
+                continue
+            rows.append([_jit.KIND_ATT, (lat if lat > 0.0 else 0.0) if lat_comp else 0.0, *z])
+        elif isinstance(m, PositionSample):
+            z = _position_values(m)
+            lat = t_filter - m.time_s
+            if z is None or lat < -_TIME_SLACK_S or lat > max_lat:
+                n_pos_rej += 1
+                continue
+            rows.append([_jit.KIND_POS, (lat if lat > 0.0 else 0.0) if lat_comp else 0.0, *z])
+    if rows:
+        meas = np.array(rows)
+        res = np.empty((len(rows), 2))
+    else:
+        meas, res = _NO_ROWS, _NO_RES
+    # Read-only inputs always (a writable one would compile a second specialisation).
+    x, p, changed = _jit.kernel()(_ro_view(state.x), _ro_view(state.P), _ro_view(accel),
+                                  kf.dt, n_sub, kf.Q, meas, kf.r_att, kf.r_pos,
+                                  float(kf.gate), res)
+    if rows:
+        for (kind, *_), (applied, nis) in zip(rows, res.tolist(), strict=True):
+            if kind == _jit.KIND_ATT:
+                nis_att = nis
+                if applied:
+                    n_att_ok += 1
+                else:
+                    n_att_gate += 1
+            else:
+                nis_pos = nis
+                if applied:
+                    n_pos_ok += 1
+                else:
+                    n_pos_gate += 1
+    if changed:
+        x.flags.writeable = False
+        p.flags.writeable = False
+    else:  # nothing happened: the input arrays (copied if the caller's were writable)
+        x = state.x if not state.x.flags.writeable else _frozen(state.x.copy())
+        p = state.P if not state.P.flags.writeable else _frozen(state.P.copy())
+    new_state = EkfState(
+        t_filter, x, p, accel, n_att_ok, n_pos_ok, n_att_rej, n_pos_rej, n_imu_rej,
+        n_att_gate, n_pos_gate, nis_att, nis_pos,
+    )
+    return new_state, StateEstimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's disk cache) the compiled step now, with the argument
+    types :func:`ekf_step` passes, instead of in the first step: seconds on a fresh install,
+    ~0.5 s from the cache, which a lockstep peer or a real-time loop must not wait for."""
+    cfg = EkfConfig()
+    z3 = np.zeros(3)
+    s0 = ekf_init(cfg, AttitudeSample(0.0, z3, z3), PositionSample(0.0, z3, z3))
+    ekf_step(s0, [AttitudeSample(0.001, z3, z3), PositionSample(0.001, z3, z3)], 0.002, cfg)
 
 
 def state_estimate(state: EkfState) -> StateEstimate:

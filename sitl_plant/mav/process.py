@@ -36,7 +36,12 @@ from mavlink_bridge.cli import (
     security_from_args,
 )
 from mavlink_bridge.connection import MavConnection
-from mavlink_bridge.sched import add_rt_arguments, apply_rt_priority, freeze_startup_objects
+from mavlink_bridge.sched import (
+    add_rt_arguments,
+    apply_rt_priority,
+    freeze_startup_objects,
+    hold_cpu_latency,
+)
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
@@ -52,10 +57,11 @@ class TlogWriter:
     """Telemetry log in MAVProxy's .tlog format, written as it goes (each step's frames handed
     to a background writer in one chunk: :class:`companion.fileio.AppendLog`): readable by
     pymavlink's mavlogdump and MAVExplorer up to the moment of a crash, and the real-time
-    loop never waits on the disk."""
+    loop never waits on the disk. ``background=False``: written in the caller's thread."""
 
-    def __init__(self, path: str, clock: Callable[[], float]) -> None:
-        self._log = AppendLog(path)
+    def __init__(self, path: str, clock: Callable[[], float], *, background: bool = True
+                 ) -> None:
+        self._log = AppendLog(path, background=background)
         self._clock = clock
 
     def attach(self, conn: MavConnection) -> None:
@@ -120,7 +126,8 @@ class PlantProcess:
                  scenario_start_s: float = 0.0, seed: int | None = None,
                  tuned_pid: bool = False,
                  signing: SigningConfig | None = None,
-                 allow_sources: SourceAllowList | None = None) -> None:
+                 allow_sources: SourceAllowList | None = None,
+                 log_thread: bool = True) -> None:
         """``transports`` (by link name) replaces opening the links' URLs — e.g. in-memory
         transports in tests. ``tlog_path`` records every frame sent and received (tlog
         format: 8-byte big-endian µs timestamp of simulation time, then the frame).
@@ -133,7 +140,10 @@ class PlantProcess:
         scenario's; ``tuned_pid``: the autopilot's cascade flies with the scenario's
         ``[controller.pid]`` gains instead of PX4's defaults. ``signing`` / ``allow_sources``:
         MAVLink 2 signing and the command allow-list on every link
-        (:mod:`mavlink_bridge.signing`)."""
+        (:mod:`mavlink_bridge.signing`). ``log_thread``: the tlog and the truth CSV are written
+        by background threads (real time: the loop never waits on the disk); ``False`` writes
+        them in the loop (lockstep: no hand-over to another thread each step)."""
+        from companion.estimation.ekf import warm_up as ekf_warm_up
         from sitl_plant.autopilot.build import build_autopilot
         from sitl_plant.scenario import load_scenario
         from sitl_plant.sim import SimSwitches, Simulation
@@ -150,6 +160,7 @@ class PlantProcess:
                               scenario_start_s=scenario_start_s, seed=seed)
         autopilot, state, params, missions = build_autopilot(
             self.scenario, home, system_id, gains=self.scenario.pid if tuned_pid else None)
+        ekf_warm_up()  # the autopilot's compiled EKF step now, not in the first step
         opened: list[Link] = []
         try:
             for spec in links:
@@ -172,7 +183,8 @@ class PlantProcess:
         self.every = self.scenario.control_every
         self.pending: list = []
         self._stop: Callable[[], bool] = lambda: False  # run()'s stop flag, for the waits
-        self.tlog = TlogWriter(tlog_path, lambda: self.sim.time_s) if tlog_path else None
+        self.tlog = TlogWriter(tlog_path, lambda: self.sim.time_s,
+                               background=log_thread) if tlog_path else None
         if self.tlog is not None:
             for link in self.server.links:
                 self.tlog.attach(link.conn)
@@ -190,7 +202,7 @@ class PlantProcess:
         if truth_path is not None:
             self.truth = CsvRows(truth_path, truth_columns(self.scenario.airframe.n_rotors),
                                  f"scenario: {self.scenario.name}; scenario start "
-                                 f"{scenario_start_s:g} s")
+                                 f"{scenario_start_s:g} s", background=log_thread)
 
     @property
     def time_s(self) -> float:
@@ -439,12 +451,17 @@ def main(argv: list[str] | None = None) -> int:
                             peer_timeout_s=args.peer_timeout, truth_path=args.truth,
                             scenario_start_s=args.scenario_start, seed=args.seed,
                             tuned_pid=args.tuned_pid, signing=sec.signing,
-                            allow_sources=sec.allow_sources)
+                            allow_sources=sec.allow_sources,
+                            # lockstep: simulated time waits for a slow write anyway
+                            log_thread=not args.lockstep)
         try:
             sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing open
         except ConfigError:
             proc.close()
             raise
+        if args.lockstep and args.rt_priority is None:
+            # lockstep hands over to the peer at every step: keep the CPUs out of deep idle
+            sched += ", " + hold_cpu_latency()
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
