@@ -184,7 +184,9 @@ def _running_with(text: str) -> list[str]:
                                  pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
 def test_sitl_flight_stops_every_process_it_started_when_interrupted(tmp_path, sig):
     out = tmp_path / "run"
-    proc = subprocess.Popen([str(BIN / "sitl-flight"), "--scenario", str(short_scenario(tmp_path)),
+    # long enough that the (fast) lockstep flight cannot end before the signal
+    scenario = short_scenario(tmp_path, duration_s=300.0)
+    proc = subprocess.Popen([str(BIN / "sitl-flight"), "--scenario", str(scenario),
                              "--controller", "ndob", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

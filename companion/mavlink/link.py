@@ -135,16 +135,19 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
     """(sample, None) for a sane ATTITUDE / LOCAL_POSITION_NED / HIGHRES_IMU, (None, reason)
     for a rejected one, (None, None) for any other message. Time: autopilot boot time in s."""
     mid = msg.get_msgId()
-    if mid == _ID_ATTITUDE:
-        e = (msg.roll, msg.pitch, msg.yaw)
-        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if not _finite(*e, *w):
+    if mid == _ID_ATTITUDE:  # the 250 Hz case, written out (no generator per check)
+        r, p, y = msg.roll, msg.pitch, msg.yaw
+        wr, wp, wy = msg.rollspeed, msg.pitchspeed, msg.yawspeed
+        # float32 fields: a sum of six cannot overflow, so it is finite iff each one is
+        if not math.isfinite(r + p + y + wr + wp + wy):
             return None, SampleReject.NON_FINITE
         m = limits.angle_margin_rad
-        if not (_within(math.pi + m, e[0], e[2]) and _within(0.5 * math.pi + m, e[1])
-                and _within(limits.max_rate_rad_s, *w)):
+        lim_a, lim_p, lim_w = math.pi + m, 0.5 * math.pi + m, limits.max_rate_rad_s
+        if not (-lim_a <= r <= lim_a and -lim_a <= y <= lim_a and -lim_p <= p <= lim_p
+                and -lim_w <= wr <= lim_w and -lim_w <= wp <= lim_w and -lim_w <= wy <= lim_w):
             return None, SampleReject.ABSURD
-        return AttitudeSample(msg.time_boot_ms / 1e3, np.array(e), np.array(w)), None
+        return AttitudeSample(msg.time_boot_ms / 1e3, np.array((r, p, y)),
+                              np.array((wr, wp, wy))), None
     if mid == _ID_LOCAL_POSITION_NED:
         p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
         if not _finite(*p, *v):
@@ -617,11 +620,13 @@ class CompanionLink:
                       f"(none for {self.heartbeat_timeout_s:g} s)")
         self._fresh = fresh
         if fresh:
-            self._streams, cmds = self._streams.step(acks, now_s, retry_s=self.retry_s,
-                                                     max_attempts=self.max_attempts)
-            for cmd, conf in cmds:
-                self.send_command_long(cmd, conf)
-            self._param_step(pvals, now_s)
+            if acks or not self._streams.done:  # (a finished exchange has nothing to do)
+                self._streams, cmds = self._streams.step(acks, now_s, retry_s=self.retry_s,
+                                                         max_attempts=self.max_attempts)
+                for cmd, conf in cmds:
+                    self.send_command_long(cmd, conf)
+            if pvals or (self._params is not None and not self._params.done):
+                self._param_step(pvals, now_s)
         if now_s >= self._next_hb_s:
             self.conn.send(M.MAVLink_heartbeat_message(
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,

@@ -223,7 +223,8 @@ def actuator_controls_message(controls: Sequence[float], *, target: Target,
     c = [float(x) for x in controls]
     if not 1 <= len(c) <= MAX_ACTUATOR_CONTROLS:
         raise ValueError(f"actuator controls: 1..{MAX_ACTUATOR_CONTROLS} values, got {len(c)}")
-    _finite("actuator controls", *c)
+    if not math.isfinite(sum(c)):  # (one test for all: the usual case)
+        _finite("actuator controls", *c)
     if min(c) < 0.0 or max(c) > 1.0:
         raise ValueError(f"actuator controls must be in [0, 1], got {c}")
     c += [0.0] * (MAX_ACTUATOR_CONTROLS - len(c))
@@ -498,18 +499,28 @@ class Px4Profile:
     def motor_controls(self, omega_rad_s: Sequence[float]) -> np.ndarray:
         """(N,) controls ``(ω − ω_min)/(ω_max − ω_min)`` clipped to [0, 1] (ValueError if the
         count differs from ``n_rotors`` or a value is non-finite)."""
-        w = np.asarray(omega_rad_s, dtype=float)
-        if w.shape != (self.n_rotors,):
+        return np.array(self._motor_controls(omega_rad_s))
+
+    def _motor_controls(self, omega_rad_s: Sequence[float]) -> list[float]:
+        # Python floats: numpy's per-call overhead dominates on 8 values (this runs at 250 Hz)
+        w = omega_rad_s.tolist() if type(omega_rad_s) is np.ndarray else omega_rad_s
+        try:
+            w = [float(x) for x in w]
+        except (TypeError, ValueError):
+            w = []
+        if len(w) != self.n_rotors or (type(omega_rad_s) is np.ndarray
+                                       and omega_rad_s.ndim != 1):
             raise ValueError(f"motor command: {self.n_rotors} rotor speeds expected, got shape "
-                             f"{w.shape}")
-        if not np.all(np.isfinite(w)):
-            raise ValueError(f"motor command: non-finite rotor speed in {w.tolist()}")
-        return np.clip((w - self.omega_min_rad_s) * self._inv_span, 0.0, 1.0)
+                             f"{np.shape(omega_rad_s)}")
+        if not math.isfinite(sum(w)) and not all(map(math.isfinite, w)):  # (sum: fast path)
+            raise ValueError(f"motor command: non-finite rotor speed in {w}")
+        lo, k = self.omega_min_rad_s, self._inv_span
+        return [0.0 if (c := (x - lo) * k) < 0.0 else (1.0 if c > 1.0 else c) for x in w]
 
     def motor_setpoint(self, omega_rad_s: Sequence[float], *, target: Target,
                        time_usec: int) -> Any:
-        return actuator_controls_message(self.motor_controls(omega_rad_s).tolist(),
-                                         target=target, time_usec=time_usec)
+        return actuator_controls_message(self._motor_controls(omega_rad_s), target=target,
+                                         time_usec=time_usec)
 
     def attitude_setpoint(self, q_wxyz: Sequence[float], thrust_n: float, *, target: Target,
                           time_boot_ms: int) -> Any:
