@@ -686,7 +686,10 @@ def test_sitl_flight_link_options_validated(capsys) -> None:
                       (["--link-jitter-ms", "nan"], "--link-jitter-ms nan"),
                       (["--link-latency-ms", "50"], "need --realtime"),
                       (["--link-loss", "0.2", "--inproc"], "not with --inproc"),
-                      (["--link-loss", "0.2", "--link-seed", "-1"], "--link-seed -1")):
+                      (["--link-loss", "0.2", "--link-seed", "-1"], "--link-seed -1"),
+                      (["--link-loss", "0.2", "--companion-link", "direct"],
+                       "not with --companion-link direct"),
+                      (["--inproc", "--companion-link", "direct"], "are for MAVLink runs")):
         assert main(argv) == 2, argv
         assert msg in capsys.readouterr().err, argv
 

@@ -101,9 +101,13 @@ def test_ndob_over_mavlink_within_20_percent_of_inproc(tmp_path):
 
 
 def test_lockstep_across_processes_is_deterministic(tmp_path):
+    """Two lockstep flights of one scenario and seed give the same truth, byte for byte:
+    one through the bridge, one with the companion on the plant's own link (direct), so the
+    bridge changes nothing either."""
     sc = load_scenario(short_scenario(tmp_path, duration_s=2.5))
     a = fly_mavlink(sc, "ndob", tmp_path / "a", scenario_start_s=QUICK_START_S)
-    b = fly_mavlink(sc, "ndob", tmp_path / "b", scenario_start_s=QUICK_START_S)
+    b = fly_mavlink(sc, "ndob", tmp_path / "b", scenario_start_s=QUICK_START_S, direct=True)
+    assert not (tmp_path / "b" / "bridge.log").exists()  # no bridge in the direct flight
     ta = (tmp_path / "a" / "truth.csv").read_bytes()
     tb = (tmp_path / "b" / "truth.csv").read_bytes()
     assert ta == tb

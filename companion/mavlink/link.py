@@ -569,7 +569,11 @@ class CompanionLink:
             src = (rm.system_id, rm.component_id)
             from_target = src == self.target
             if from_target:
-                self._heard_s = now_s
+                # heard when it was received (a message read during a lockstep stall, e.g.
+                # the last one of a plant killed mid-step, is not news at the resume)
+                heard = rm.time_s if rm.time_s < now_s else now_s
+                if heard > self._heard_s:
+                    self._heard_s = heard
             if from_target and mid in (_ID_ATTITUDE, _ID_LOCAL_POSITION_NED, _ID_HIGHRES_IMU):
                 self._take_sample(msg, now_s, samples)
             elif mid == _ID_HEARTBEAT:

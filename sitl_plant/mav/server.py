@@ -268,8 +268,10 @@ class AutopilotServer:
             return
         if mtype == "TIMESYNC":
             if msg.tc1 == 0:
-                link.conn.send_to(M.MAVLink_timesync_message(round(now_s * 1e9), msg.ts1),
-                                  rm.peer)
+                # tc1 = 0 marks a request: an answer at t = 0 (lockstep's first step) says
+                # 1 ns, or a lockstep peer would take it for the plant's tick
+                link.conn.send_to(M.MAVLink_timesync_message(max(1, round(now_s * 1e9)),
+                                                             msg.ts1), rm.peer)
             else:  # an answer to ours: the lockstep handshake (sitl_plant.mav.process)
                 self.timesync_replies.append((rm.system_id, rm.component_id, int(msg.ts1),
                                               link.name))
