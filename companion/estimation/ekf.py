@@ -739,19 +739,19 @@ def _step_compiled(state: EkfState, measurements: Sequence[Measurement], t_filte
     rows: list[list[float]] = []
     for m in measurements:
         if isinstance(m, AttitudeSample):
-            z = _attitude_values(m)
-            lat = t_filter - m.time_s
-            if z is None or lat < -_TIME_SLACK_S or lat > max_lat:
-                n_att_rej += 1
-                continue
-            rows.append([_jit.KIND_ATT, (lat if lat > 0.0 else 0.0) if lat_comp else 0.0, *z])
+            kind, z = _jit.KIND_ATT, _attitude_values(m)
         elif isinstance(m, PositionSample):
-            z = _position_values(m)
-            lat = t_filter - m.time_s
-            if z is None or lat < -_TIME_SLACK_S or lat > max_lat:
+            kind, z = _jit.KIND_POS, _position_values(m)
+        else:
+            continue
+        lat = t_filter - m.time_s
+        if z is None or lat < -_TIME_SLACK_S or lat > max_lat:
+            if kind == _jit.KIND_ATT:
+                n_att_rej += 1
+            else:
                 n_pos_rej += 1
-                continue
-            rows.append([_jit.KIND_POS, (lat if lat > 0.0 else 0.0) if lat_comp else 0.0, *z])
+            continue
+        rows.append([kind, (lat if lat > 0.0 else 0.0) if lat_comp else 0.0, *z])
     if rows:
         meas = np.array(rows)
         res = np.empty((len(rows), 2))

@@ -38,28 +38,38 @@ def _wrap(a: float) -> float:
     return _PI - (_PI - a) % _TWO_PI
 
 
+# Products as loops that skip the sparse factor's zeros (H is 6×24 with ~20 entries, F the
+# identity plus ~80): faster than a BLAS call at this size, and quicker to compile.
+def _mul_sparse_left(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for a sparse ``a`` (m, n) and a dense ``b`` (n, k)."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            aij = a[i, j]
+            if aij != 0.0:
+                for c in range(b.shape[1]):
+                    out[i, c] += aij * b[j, c]
+    return out
+
+
+def _add_mul_sparse_right_t(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> None:
+    """out += x @ aᵀ for a dense ``x`` (m, n) and a sparse ``a`` (k, n); ``out`` (m, k)."""
+    for k in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            akj = a[k, j]
+            if akj != 0.0:
+                for i in range(x.shape[0]):
+                    out[i, k] += x[i, j] * akj
+
+
 def _apply(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray,
            gate: float, res: np.ndarray) -> bool:
     """Kalman update in place (the arithmetic of ekf._Filter.apply); res ← (applied, NIS)."""
     n = x.shape[0]
     m = y.shape[0]
-    # Products as loops that skip H's zeros (no BLAS call: at 6×24 its overhead dominates).
-    hp = np.zeros((m, n))  # H P
-    for i in range(m):
-        for j in range(n):
-            hij = H[i, j]
-            if hij != 0.0:
-                for c in range(n):
-                    hp[i, c] += hij * P[j, c]
+    hp = _mul_sparse_left(H, P)  # H P
     S = R.copy()  # H P Hᵀ + R
-    for i in range(m):
-        for k in range(m):
-            t = 0.0
-            for j in range(n):
-                hkj = H[k, j]
-                if hkj != 0.0:
-                    t += hp[i, j] * hkj
-            S[i, k] += t
+    _add_mul_sparse_right_t(hp, H, S)
     # Cholesky S = L Lᵀ (dposv's factorisation); not positive definite → not applied
     L = np.zeros((m, m))
     for j in range(m):
@@ -215,22 +225,8 @@ def _predict(x: np.ndarray, P: np.ndarray, u: np.ndarray, dt: float, Q: np.ndarr
         for c in range(12):
             F[r, 6 + c] = blk[c] * hdt2
             F[3 + r, 6 + c] = blk[c] * dt
-    # F P Fᵀ + Q as loops that skip F's zeros (F is the identity plus ~80 entries).
-    n = P.shape[0]
-    fp = np.zeros((n, n))
-    for i in range(n):
-        for j in range(n):
-            fij = F[i, j]
-            if fij != 0.0:
-                for c in range(n):
-                    fp[i, c] += fij * P[j, c]
-    out = Q.copy()
-    for k in range(n):
-        for j in range(n):
-            fkj = F[k, j]
-            if fkj != 0.0:
-                for i in range(n):
-                    out[i, k] += fp[i, j] * fkj
+    out = Q.copy()  # F P Fᵀ + Q
+    _add_mul_sparse_right_t(_mul_sparse_left(F, P), F, out)
     return out
 
 
@@ -332,6 +328,7 @@ def kernel() -> Callable[..., Any]:
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # The helpers first, so that the kernel's source calls their compiled versions.
-    for name in ("_wrap", "_apply", "_euler_rate_terms", "_rot_terms", "_predict"):
+    for name in ("_wrap", "_mul_sparse_left", "_add_mul_sparse_right_t", "_apply",
+                 "_euler_rate_terms", "_rot_terms", "_predict"):
         g[name] = jit(g[name])
     return jit(_kernel_py)
