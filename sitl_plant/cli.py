@@ -212,7 +212,10 @@ def _mavlink_main(args: argparse.Namespace, scenario: Any, names: list[str], out
     def _terminate(signum: int, _frame: object) -> None:
         raise KeyboardInterrupt  # SIGTERM as Ctrl-C: the processes started get stopped
 
+    # SIGINT too, explicitly, as the plant, bridge and companion do: a shell that starts us in
+    # the background leaves SIGINT ignored, and then Python installs no KeyboardInterrupt
     signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, _terminate)
 
     results = {}
     for name in names:
