@@ -240,6 +240,23 @@ def test_fence_geometry():
 # ---------------------------------------------------------------------------------------------
 
 
+def test_a_broken_covariance_fails_the_position_check_without_raising():
+    """A diverged EKF can leave a negative or NaN position variance: the autopilot reports
+    the position as not OK (a pre-arm failure) instead of raising from its telemetry."""
+    import dataclasses
+
+    f = Flight()
+    f.run(1.0)
+    assert f.ap.prearm_failures(f.st, f.t) == []
+    for bad in (-1e-3, float("nan")):
+        p = np.array(f.st.ekf.P)
+        p[0, 0] = bad
+        p.flags.writeable = False
+        st = dataclasses.replace(f.st, ekf=dataclasses.replace(f.st.ekf, P=p))
+        assert f.ap.prearm_failures(st, f.t) != []
+        f.ap.telemetry(st)  # no exception
+
+
 def test_arm_takeoff_hold_land_autodisarm():
     f = Flight()
     assert f.cmd("arm").result == RESULT_TEMPORARILY_REJECTED  # no estimate yet

@@ -670,7 +670,10 @@ def test_paper_latency_onset_without_the_monitor_leaves_the_bound(mode) -> None:
     assert r["after_onset_max_ep"] > 3 * BOUND_M, r
     assert r["raised"] is None, r  # nothing raised out of Companion.step
     if mode == "motors":
-        assert r["phase"] is Phase.DONE and r["reason"].startswith("hold"), r
+        # handed back: Hold confirmed, or the diverged vehicle disarmed by the autopilot (on
+        # the ground) before it was (DONE comes only from the handback)
+        assert r["phase"] is Phase.DONE, r
+        assert r["reason"].startswith("hold") or r["reason"].endswith("disarmed"), r
 
 
 # ------------------------------------------------------------------------------------------

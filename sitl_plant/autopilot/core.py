@@ -834,7 +834,9 @@ class Autopilot:
         if st.ekf is None or t - st.last_pos_s > self.flight.pos_timeout_s:
             return False
         p = st.ekf.P
-        return math.sqrt(float(p[0, 0] + p[1, 1])) < self.flight.arm_pos_std_m
+        # on the variance: a diverged filter's covariance can be negative or NaN (not OK)
+        var = float(p[0, 0] + p[1, 1])
+        return 0.0 <= var < self.flight.arm_pos_std_m ** 2
 
     def _maybe_set_home(self, w: _Work, t: float) -> None:
         vx, vy, vz = w.v
