@@ -100,7 +100,6 @@ from mavlink_bridge.sched import (
     add_rt_arguments,
     apply_rt_priority,
     freeze_startup_objects,
-    hold_cpu_latency,
 )
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
@@ -856,13 +855,11 @@ def main(argv: list[str] | None = None) -> int:
         sec: Security = security_from_args(args)
         transport = open_transport(args.connect)
         try:
-            sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing open
+            # last: a refusal leaves nothing open
+            sched = apply_rt_priority(args.rt_priority, lockstep=args.lockstep)
         except ConfigError:
             transport.close()
             raise
-        if args.lockstep and args.rt_priority is None:
-            # lockstep hands over to the plant at every step: keep the CPUs out of deep idle
-            sched += ", " + hold_cpu_latency()
     except (ConfigError, TransportError, ValueError) as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return 2

@@ -25,12 +25,14 @@ def add_rt_arguments(p: argparse.ArgumentParser) -> None:
                         "needs root or CAP_SYS_NICE (default: normal scheduling)")
 
 
-def apply_rt_priority(priority: int | None) -> str:
-    """Switch this process to SCHED_FIFO at ``priority`` (None: nothing). Returns a short
+def apply_rt_priority(priority: int | None, *, lockstep: bool = False) -> str:
+    """Switch this process to SCHED_FIFO at ``priority`` (None: nothing), with the CPU latency
+    request; ``lockstep`` (a process stepped in turn with another) holds that request under
+    normal scheduling too: each step hands over between processes. Returns a short
     description for the start-up log line. Raises ConfigError (out of range, not permitted,
     not supported here) and changes nothing then."""
     if priority is None:
-        return "normal scheduling"
+        return "normal scheduling" + (", " + hold_cpu_latency() if lockstep else "")
     if isinstance(priority, bool) or not RT_PRIORITY_MIN <= priority <= RT_PRIORITY_MAX:
         raise ConfigError(f"--rt-priority = {priority!r}: must be an integer in "
                           f"[{RT_PRIORITY_MIN}, {RT_PRIORITY_MAX}]")

@@ -640,15 +640,9 @@ def ekf_step(
     if not dt_total >= -_TIME_SLACK_S:
         raise ValueError(f"ekf_step: t_s = {t_s!r} is before the state time {state.time_s!r}")
     kf = _filter_for(config)
-    kf.x, kf.P = state.x, state.P
-    n_att_ok, n_pos_ok = state.n_att_applied, state.n_pos_applied
-    n_att_rej, n_pos_rej = state.n_att_rejected, state.n_pos_rejected
-    n_imu_rej = state.n_imu_rejected
-    n_att_gate, n_pos_gate = state.n_att_gated, state.n_pos_gated
-    nis_att, nis_pos = state.nis_att, state.nis_pos
-
     # Input: mean of the valid IMU samples delivered with this call.
     accel = state.last_accel_frd_m_s2
+    n_imu_rej = state.n_imu_rejected
     acc_sum = None
     n_imu = 0
     for m in measurements:
@@ -667,52 +661,28 @@ def ekf_step(
         n_sub = max(1, math.ceil(dt_total / config.max_dt_s - 1e-9))
         kf.set_dt(dt_total / n_sub)
     t_filter = max(float(t_s), state.time_s)
+    rows, n_att_rej, n_pos_rej = _checked_rows(state, measurements, t_filter, config)
     if compiled:
-        return _step_compiled(state, measurements, t_filter, config, kf, accel, n_sub,
-                              n_imu_rej)
-    for _ in range(n_sub):
-        kf.predict(u=accel)
+        x, p, results = _updates_compiled(state, kf, accel, n_sub, rows)
+    else:
+        x, p, results = _updates_filterpy(state, kf, accel, n_sub, rows)
 
-    lat_comp = config.latency_comp == 1
-    for m in measurements:
-        if isinstance(m, AttitudeSample):
-            z = _attitude_values(m)
-            lat = t_filter - m.time_s
-            if z is None or lat < -_TIME_SLACK_S or lat > config.max_latency_s:
-                n_att_rej += 1
-                continue
-            y = kf.attitude_residual(z, max(lat, 0.0) if lat_comp else 0.0)
-            applied, nis_att = kf.apply(y, kf.h_att, kf.r_att)
+    n_att_ok, n_pos_ok = state.n_att_applied, state.n_pos_applied
+    n_att_gate, n_pos_gate = state.n_att_gated, state.n_pos_gated
+    nis_att, nis_pos = state.nis_att, state.nis_pos
+    for (kind, *_), (applied, nis) in zip(rows, results, strict=True):
+        if kind == _jit.KIND_ATT:
+            nis_att = nis
             if applied:
-                kf.x[_YAW] = _wrap(float(kf.x[_YAW]))
                 n_att_ok += 1
             else:
                 n_att_gate += 1
-        elif isinstance(m, PositionSample):
-            z = _position_values(m)
-            lat = t_filter - m.time_s
-            if z is None or lat < -_TIME_SLACK_S or lat > config.max_latency_s:
-                n_pos_rej += 1
-                continue
-            y = kf.position_residual(z, max(lat, 0.0) if lat_comp else 0.0, accel)
-            applied, nis_pos = kf.apply(y, kf.h_pos, kf.r_pos)
+        else:
+            nis_pos = nis
             if applied:
                 n_pos_ok += 1
             else:
                 n_pos_gate += 1
-
-    x, p = kf.x, kf.P
-    kf.x, kf.P = state.x, state.P  # the shared filter must not hold the result's arrays
-    if x is not state.x:
-        _frozen(x)
-    elif x.flags.writeable:  # a hand-made input state: do not share its writable array
-        x = _frozen(x.copy())
-    if p is not state.P:
-        p = p + p.T
-        p *= 0.5
-        _frozen(p)
-    elif p.flags.writeable:
-        p = _frozen(p.copy())
     new_state = EkfState(
         t_filter, x, p, accel, n_att_ok, n_pos_ok, n_att_rej, n_pos_rej, n_imu_rej,
         n_att_gate, n_pos_gate, nis_att, nis_pos,
@@ -721,19 +691,12 @@ def ekf_step(
     return new_state, StateEstimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
 
 
-_NO_ROWS = np.zeros((0, _jit.N_MEAS_COLS))
-_NO_RES = np.zeros((0, 2))
-
-
-def _step_compiled(state: EkfState, measurements: Sequence[Measurement], t_filter: float,
-                   config: EkfConfig, kf: _Filter, accel: np.ndarray, n_sub: int,
-                   n_imu_rej: int) -> tuple[EkfState, StateEstimate]:
-    """The rest of :func:`ekf_step` through the compiled kernel: the same checks and counts,
-    the prediction and the updates in one call."""
-    n_att_ok, n_pos_ok = state.n_att_applied, state.n_pos_applied
+def _checked_rows(state: EkfState, measurements: Sequence[Measurement], t_filter: float,
+                  config: EkfConfig) -> tuple[list[list[float]], int, int]:
+    """The attitude and position samples to apply, in order, as rows (kind, age used, z(6))
+    of the kernel's measurement table, and the updated rejection counts (attitude,
+    position): non-finite or absurd, from the future, or older than ``EKF_MAX_LAT``."""
     n_att_rej, n_pos_rej = state.n_att_rejected, state.n_pos_rejected
-    n_att_gate, n_pos_gate = state.n_att_gated, state.n_pos_gated
-    nis_att, nis_pos = state.nis_att, state.nis_pos
     lat_comp = config.latency_comp == 1
     max_lat = config.max_latency_s
     rows: list[list[float]] = []
@@ -752,6 +715,52 @@ def _step_compiled(state: EkfState, measurements: Sequence[Measurement], t_filte
                 n_pos_rej += 1
             continue
         rows.append([kind, (lat if lat > 0.0 else 0.0) if lat_comp else 0.0, *z])
+    return rows, n_att_rej, n_pos_rej
+
+
+def _updates_filterpy(state: EkfState, kf: _Filter, accel: np.ndarray, n_sub: int,
+                      rows: list[list[float]]
+                      ) -> tuple[np.ndarray, np.ndarray, list[tuple[bool, float]]]:
+    """The prediction and the updates on the filterpy object (the reference path):
+    read-only (x, P) not sharing a writable array with ``state``, and (applied, NIS) per
+    row."""
+    kf.x, kf.P = state.x, state.P
+    for _ in range(n_sub):
+        kf.predict(u=accel)
+    results = []
+    for kind, lat, *z in rows:
+        if kind == _jit.KIND_ATT:
+            y = kf.attitude_residual(z, lat)
+            applied, nis = kf.apply(y, kf.h_att, kf.r_att)
+            if applied:
+                kf.x[_YAW] = _wrap(float(kf.x[_YAW]))
+        else:
+            y = kf.position_residual(z, lat, accel)
+            applied, nis = kf.apply(y, kf.h_pos, kf.r_pos)
+        results.append((applied, nis))
+    x, p = kf.x, kf.P
+    kf.x, kf.P = state.x, state.P  # the shared filter must not hold the result's arrays
+    if x is not state.x:
+        _frozen(x)
+    elif x.flags.writeable:  # a hand-made input state: do not share its writable array
+        x = _frozen(x.copy())
+    if p is not state.P:
+        p = p + p.T
+        p *= 0.5
+        _frozen(p)
+    elif p.flags.writeable:
+        p = _frozen(p.copy())
+    return x, p, results
+
+
+_NO_ROWS = np.zeros((0, _jit.N_MEAS_COLS))
+_NO_RES = np.zeros((0, 2))
+
+
+def _updates_compiled(state: EkfState, kf: _Filter, accel: np.ndarray, n_sub: int,
+                      rows: list[list[float]]
+                      ) -> tuple[np.ndarray, np.ndarray, list[tuple[bool, float]]]:
+    """:func:`_updates_filterpy` in one call of the compiled kernel (the same arithmetic)."""
     if rows:
         meas = np.array(rows)
         res = np.empty((len(rows), 2))
@@ -761,31 +770,13 @@ def _step_compiled(state: EkfState, measurements: Sequence[Measurement], t_filte
     x, p, changed = _jit.kernel()(_ro_view(state.x), _ro_view(state.P), _ro_view(accel),
                                   kf.dt, n_sub, kf.Q, meas, kf.r_att, kf.r_pos,
                                   float(kf.gate), res)
-    if rows:
-        for (kind, *_), (applied, nis) in zip(rows, res.tolist(), strict=True):
-            if kind == _jit.KIND_ATT:
-                nis_att = nis
-                if applied:
-                    n_att_ok += 1
-                else:
-                    n_att_gate += 1
-            else:
-                nis_pos = nis
-                if applied:
-                    n_pos_ok += 1
-                else:
-                    n_pos_gate += 1
     if changed:
         x.flags.writeable = False
         p.flags.writeable = False
     else:  # nothing happened: the input arrays (copied if the caller's were writable)
         x = state.x if not state.x.flags.writeable else _frozen(state.x.copy())
         p = state.P if not state.P.flags.writeable else _frozen(state.P.copy())
-    new_state = EkfState(
-        t_filter, x, p, accel, n_att_ok, n_pos_ok, n_att_rej, n_pos_rej, n_imu_rej,
-        n_att_gate, n_pos_gate, nis_att, nis_pos,
-    )
-    return new_state, StateEstimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
+    return x, p, [(a == 1.0, nis) for a, nis in res.tolist()] if rows else []
 
 
 def warm_up() -> None:

@@ -40,7 +40,6 @@ from mavlink_bridge.sched import (
     add_rt_arguments,
     apply_rt_priority,
     freeze_startup_objects,
-    hold_cpu_latency,
 )
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
@@ -455,13 +454,11 @@ def main(argv: list[str] | None = None) -> int:
                             # lockstep: simulated time waits for a slow write anyway
                             log_thread=not args.lockstep)
         try:
-            sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing open
+            # last: a refusal leaves nothing open
+            sched = apply_rt_priority(args.rt_priority, lockstep=args.lockstep)
         except ConfigError:
             proc.close()
             raise
-        if args.lockstep and args.rt_priority is None:
-            # lockstep hands over to the peer at every step: keep the CPUs out of deep idle
-            sched += ", " + hold_cpu_latency()
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
