@@ -249,6 +249,7 @@ class Companion:
         self.health_state: LinkHealthState | None = \
             self.health.init() if self.health is not None else None
         self._timesync_answers: list[int] = []
+        self._log_row: tuple | None = None  # the last step's flight-log row, not written yet
 
     def _clock(self) -> float:
         return self._tick_s if self._lockstep else time.monotonic()
@@ -272,6 +273,7 @@ class Companion:
         already read from the connection, else read here), estimate, decide, send."""
         u = self._receive(now_s, received)
         self._control(u, now_s)
+        self._write_log()
 
     def _receive(self, now_s: float, received: Sequence[ReceivedMessage] | None) -> LinkUpdate:
         if self._started_s != self._started_s:
@@ -348,10 +350,18 @@ class Companion:
                 self._log(f"companion: {act.text}")
         if self.flight_log is not None and sp_sent is not None and self.estimate is not None:
             o = self._out or (None, math.nan, None, None, None)
-            self.flight_log.step(now_s + (self._offset_s if self._wall_clock else 0.0),
-                                 _PHASES.index(self.state.phase.value), sp_sent.t_traj_s,
-                                 sp_sent.reference, self.estimate, *o)
+            self._log_row = (now_s + (self._offset_s if self._wall_clock else 0.0),
+                             _PHASES.index(self.state.phase.value), sp_sent.t_traj_s,
+                             sp_sent.reference, self.estimate, *o)
         self.steps += 1
+
+    def _write_log(self) -> None:
+        """Write the flight-log row of the last step (lockstep: after the step's answer is
+        out, so that the plant steps meanwhile; the row's values are immutable)."""
+        if self._log_row is not None:
+            assert self.flight_log is not None
+            row, self._log_row = self._log_row, None
+            self.flight_log.step(*row)
 
     def _link_health(self, u: LinkUpdate, now_s: float) -> str | None:
         """Step the link monitor (TIMESYNC request out when due); the reason the link is
@@ -599,6 +609,7 @@ class Companion:
 
     def close(self) -> None:
         if self.flight_log is not None:
+            self._write_log()
             self.flight_log.close()
 
     def run(self, *, stop: Callable[[], bool] = lambda: False, timeout_s: float | None = None,
@@ -705,7 +716,7 @@ class Companion:
                             # depending on start-up timing, so it is not heard at all
                             buf = []
                         self._tick_s = max(t, self._tick_s)
-                        self.step(self._tick_s, buf)
+                        self._control(self._receive(self._tick_s, buf), self._tick_s)
                         buf = []
                         if last_tick is None:
                             first_tick = t
@@ -721,6 +732,7 @@ class Companion:
                             max(1, round(self._tick_s * 1e9)), ts1))
                 finally:
                     conn.flush()
+                self._write_log()  # the plant steps meanwhile
                 last_wall = now_w
             elif last_tick is not None and now_w - last_wall > stall_s:
                 now = last_tick + (now_w - last_wall)

@@ -184,3 +184,65 @@ def test_lockstep_telemetry_is_byte_identical(tmp_path):
         logs.append((d / "plant.tlog").read_bytes())
     assert len(logs[0]) > 20_000
     assert logs[0] == logs[1]
+
+
+def test_lockstep_tick_goes_out_with_the_peers_telemetry_before_the_gcs_is_served():
+    """With a lockstep peer, each step's datagram to the peer (its telemetry, then the tick)
+    is written before the ground station's telemetry is packed, so that the peer steps while
+    the plant serves the other links; every link still gets what is due on it."""
+    clock = {"t": 0.0}
+    wire: list[tuple[str, bytes, int]] = []  # (link, datagram, GCS frames packed so far)
+    ob_plant, ob_peer = MemoryTransport.pair(clock=lambda: clock["t"])
+    gcs_plant, gcs_far = MemoryTransport.pair(clock=lambda: clock["t"])
+    peer = MavConnection(ob_peer, system_id=1, component_id=191)
+    gcs = MavConnection(gcs_far, system_id=255, component_id=190)
+
+    def recorded(name, transport):
+        send = transport.send
+
+        def rec(data: bytes) -> None:
+            wire.append((name, bytes(data), proc.server.links[1].conn.mav.seq))
+            send(data)
+            if name == "onboard":  # the peer answers each tick at once (same thread)
+                for rm in peer.poll(0.0):
+                    if rm.msg.get_type() == "TIMESYNC" and rm.msg.tc1 == 0:
+                        peer.send(M.MAVLink_timesync_message(max(1, rm.msg.ts1), rm.msg.ts1))
+        transport.send = rec
+        return transport
+
+    proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard"),
+                                 LinkSpec("gcs", "memory", "normal", True)],
+                        home=GeoPoint(*PX4_HOME),
+                        transports={"onboard": recorded("onboard", ob_plant),
+                                    "gcs": recorded("gcs", gcs_plant)},
+                        lockstep_peer=(1, 191), log=lambda s: None)
+    try:
+        steps = 100
+        for _ in range(steps):
+            proc.control_step()
+            clock["t"] = proc.time_s
+        assert proc.peer_engaged and proc.peer_stalls == 0
+        got_gcs = [r.msg.get_type() for r in gcs.poll(0.0)]
+    finally:
+        proc.close()
+    decoder = MavConnection(MemoryTransport.pair()[0], system_id=9, component_id=9)
+
+    def types(data: bytes) -> list[str]:
+        return [r.msg.get_type() for r in decoder.feed(data)]
+
+    # once the peer has answered, each step writes one datagram to it, its telemetry then
+    # the tick last; the GCS's messages of that step are packed only after it is written
+    later = wire[len(wire) // 2:]
+    assert sum(name == "onboard" for name, _, _ in later) >= 40
+    assert sum(name == "gcs" for name, _, _ in later) >= 10
+    for k, (name, data, _) in enumerate(later):
+        got = types(data)
+        if name == "onboard":
+            assert got[-1] == "TIMESYNC" and "TIMESYNC" not in got[:-1]
+        else:
+            assert "TIMESYNC" not in got  # the GCS gets no tick
+            prev_name, _, packed_before = later[k - 1]
+            assert prev_name == "onboard"
+            assert data[4] == packed_before  # its first frame was packed after the tick went
+    assert got_gcs.count("ATTITUDE") >= 10  # the GCS still gets its streams
+    assert "HEARTBEAT" in got_gcs

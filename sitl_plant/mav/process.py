@@ -47,7 +47,7 @@ from mavlink_bridge.urls import parse_endpoint
 from sitl_plant.autopilot.geo import GeoPoint
 from sitl_plant.mav import streams, telemetry
 from sitl_plant.mav.server import AutopilotServer, Link
-from sitl_plant.truthlog import truth_columns, truth_row
+from sitl_plant.truthlog import truth_columns, truth_row_of
 
 PX4_HOME = (47.397742, 8.545594, 488.0)
 
@@ -232,25 +232,26 @@ class PlantProcess:
         for m in self.pending:
             if isinstance(m, ImuSample):
                 srv.imu = m
-        # the truth at t, written once the tick is out (formatting overlaps the peer's step)
-        row = truth_row(t, self.sim, srv.state.q_sp_wxyz) if self.truth is not None else None
+        # the truth at t: its row is formatted once the tick is out (it overlaps the peer's
+        # step); the state and output objects at t are not changed by the advance
+        truth = (t, self.sim.state, self.sim.output, self.sim.ext,
+                 srv.state.q_sp_wxyz) if self.truth is not None else None
         self.pending = self.sim.advance(cmd, self.every)
-        # one datagram per link for the step's telemetry and tick (on loopback every send
-        # wakes the receiver: the largest cost of a lockstep chain)
-        for link in srv.links:
-            link.conn.hold()
-        try:
+        if self.peer is None:
             srv.publish(t, events)
-            if self.peer is not None:
-                self._expected_ns = round(t * 1e9)
-                self._send_tick()
-        finally:
-            for link in srv.links:
-                link.conn.flush()
-        if row is not None:
-            self.truth.write(row)
+        else:
+            # the peer's links first, with the tick: the peer steps while the others are served
+            srv.publish(t, events, first=self._peer_links, then=self._tick_at(t))
+        if truth is not None:
+            self.truth.write(truth_row_of(*truth, self.sim.plant.airframe))
         if self.tlog is not None:
             self.tlog.flush()
+
+    def _tick_at(self, t: float) -> Callable[[], None]:
+        def tick() -> None:
+            self._expected_ns = round(t * 1e9)
+            self._send_tick()
+        return tick
 
     def _send_tick(self) -> None:
         assert self._expected_ns is not None

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,6 +49,7 @@ def _nan(x: float) -> bool:
 
 STATUSTEXT_LEN = 50  # one STATUSTEXT chunk
 _NO_DIGITS = str.maketrans("", "", "0123456789")
+_UNBUILT = object()  # publish(): a message id not built yet this step (None: not available)
 
 
 @dataclass
@@ -417,22 +418,46 @@ class AutopilotServer:
             link.conn.send(msg)
         self._log(f"STATUSTEXT {text}")
 
-    def publish(self, now_s: float, events: list[Any]) -> None:
+    def publish(self, now_s: float, events: list[Any], *, first: Collection[str] = (),
+                then: Callable[[], None] | None = None) -> None:
         """Events of the last control step, then whatever telemetry is due on each link
-        (each link's messages go out together: one datagram, not one per message)."""
-        for link in self.links:
+        (each link's messages go out together: one datagram, not one per message).
+
+        ``first`` (link names) are served and written before the other links are served;
+        ``then()`` is called just before they are written (what it sends on them goes out
+        with their telemetry). The lockstep plant sends its peer's tick there, so that the
+        peer starts its step while the plant packs the ground station's telemetry."""
+        links = self.links
+        for link in links:
             link.conn.hold()
+        written: list[Link] = []
+        built: dict[int, Any] = {}  # one message per id and step, packed for each link
         try:
-            built = self._publish(now_s, events)
+            snap, changed = self._publish_common(now_s, events)
+            now = [link for link in links if not first or link.name in first]
+            later = [link for link in links if first and link.name not in first]
+            for link in now:
+                self._serve(link, now_s, snap, changed, built)
+            if then is not None:
+                then()
+            if later:
+                for link in now:
+                    written.append(link)
+                    link.conn.flush()
+                for link in later:
+                    self._serve(link, now_s, snap, changed, built)
         finally:
-            for link in self.links:
-                link.conn.flush()
+            for link in links:
+                if not any(link is w for w in written):
+                    link.conn.flush()
         if self._timing is not None:
             att = built.get(streams.ATTITUDE)
             self._timing.row("p", now_s, -1 if att is None else att.time_boot_ms,
                              time.monotonic())
 
-    def _publish(self, now_s: float, events: list[Any]) -> dict[int, Any]:
+    def _publish_common(self, now_s: float, events: list[Any]) -> tuple[Any, bool]:
+        """What goes to every link this step (events, STATUSTEXT, parameter and mission
+        exchanges); the telemetry snapshot, and whether the mission progress changed."""
         self._now_s = now_s
         for ev in events:
             self._event(ev)
@@ -451,18 +476,22 @@ class AutopilotServer:
         mc = (snap.mission_seq, snap.mission_total, snap.mission_state)
         changed = mc != self._last_mission_current
         self._last_mission_current = mc
-        built: dict[int, Any] = {}  # one message per id and step, packed for each link
-        for link in self.links:
-            due = link.streams.due(now_s)
-            if changed and streams.MISSION_CURRENT not in due:
-                due.append(streams.MISSION_CURRENT)
-            for mid in due:
-                if mid not in built:
-                    built[mid] = telemetry.build(mid, snap)
-                m = built[mid]
-                if m is not None:
-                    link.conn.send(m)
-        return built
+        return snap, changed
+
+    @staticmethod
+    def _serve(link: Link, now_s: float, snap: Any, changed: bool,
+               built: dict[int, Any]) -> None:
+        """Send ``link`` the telemetry due on it (``built``: messages already built this
+        step, by id; each is built once and packed for each link)."""
+        due = link.streams.due(now_s)
+        if changed and streams.MISSION_CURRENT not in due:
+            due.append(streams.MISSION_CURRENT)
+        for mid in due:
+            m = built.get(mid, _UNBUILT)
+            if m is _UNBUILT:
+                m = built[mid] = telemetry.build(mid, snap)
+            if m is not None:
+                link.conn.send(m)
 
     def _event(self, ev: Any) -> None:
         if isinstance(ev, core.StatusText):
