@@ -453,18 +453,23 @@ def validate_target(target: OffboardTarget, n_rotors: int) -> OffboardTarget:
             raise ValueError(f"thrust_norm = {target.thrust_norm!r}: must be in [0, 1]")
         return AttitudeTarget(q, w, thr)
     if isinstance(target, MotorTarget):
+        # plain floats, not a numpy array: this runs for every setpoint (250 Hz), and numpy's
+        # per-call overhead on 8 values was most of the plant's setpoint handling
+        raw = target.controls
         try:
-            c = np.asarray(target.controls, dtype=float)
+            c = tuple([float(x) for x in raw])
         except (TypeError, ValueError):
-            raise ValueError(f"controls: expected numbers, got {target.controls!r}") from None
-        if c.shape != (n_rotors,):
-            raise ValueError(f"controls: expected {n_rotors} values (one per rotor), got shape "
-                             f"{c.shape}")
-        if not np.all(np.isfinite(c)):
-            raise ValueError(f"controls: non-finite value in {c.tolist()}")
-        if np.any(c < 0.0) or np.any(c > 1.0):
-            raise ValueError(f"controls: must be in [0, 1], got {c.tolist()}")
-        return MotorTarget(tuple(c.tolist()))
+            raise ValueError(f"controls: expected {n_rotors} numbers (one per rotor), got "
+                             f"{raw!r}") from None
+        if len(c) != n_rotors:
+            raise ValueError(f"controls: expected {n_rotors} values (one per rotor), got "
+                             f"{len(c)}")
+        for x in c:
+            if not 0.0 <= x <= 1.0:
+                if not all(map(math.isfinite, c)):
+                    raise ValueError(f"controls: non-finite value in {list(c)}")
+                raise ValueError(f"controls: must be in [0, 1], got {list(c)}")
+        return MotorTarget(c)
     raise ValueError(f"unknown offboard target {target!r}")
 
 
@@ -1902,8 +1907,10 @@ class Autopilot:
         if state.armed:
             base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
         omega = np.array(state.rotor_cmd_rad_s) if state.rotor_cmd_rad_s else np.zeros(self._n)
-        controls = np.clip((omega - self._wmin) / (self._wmax - self._wmin), 0.0, 1.0)
-        if not state.armed:
+        if state.armed:  # (np.minimum/maximum: np.clip costs several µs on 8 values)
+            controls = np.minimum(np.maximum(
+                (omega - self._wmin) / (self._wmax - self._wmin), 0.0), 1.0)
+        else:
             controls = np.zeros(self._n)
         bat = state.battery
         hdg = math.degrees(float(eul[2])) % 360.0

@@ -540,5 +540,5 @@ def _offboard_target(msg: Any, telemetry: Callable[[], Any]) -> Any | None:
     if mtype == "SET_ACTUATOR_CONTROL_TARGET":
         if msg.group_mlx != 0:
             raise ValueError("actuator control group must be 0 (the eight motors)")
-        return core.MotorTarget(np.array(msg.controls, float))
+        return core.MotorTarget(tuple(msg.controls))
     return None
