@@ -39,7 +39,7 @@ import scipy.linalg
 import scipy.signal
 
 from companion.params import ConfigError, ParamGroup, param, specs
-from sitl_plant.physics import ExternalInputs
+from sitl_plant.physics import ZERO_EXTERNAL_VALUES, ExternalInputs
 
 # A physics clock n·dt may land a rounding error below a grid point k·Ts; this tolerance
 # (in units of samples) makes it select k rather than k − 1.
@@ -740,6 +740,23 @@ class Composite:
 
     def __init__(self, models: Sequence[Disturbance]) -> None:
         self.models = tuple(models)
+        fast = [getattr(m, "sample_values", None) for m in self.models]
+        self._fast = None if None in fast else tuple(fast)
+
+    def sample_values(self, t_s: float) -> tuple[float, ...]:
+        """``sample(t_s).values()``, without building arrays when there is no model or every
+        model has this fast path (the simulation's hot path: the default scenario has no
+        disturbance); the same IEEE sums, in the same order."""
+        if self._fast is None:
+            return self.sample(t_s).values()
+        if not self._fast:
+            if t_s < 0.0:
+                raise ValueError(f"t_s must be ≥ 0, got {t_s!r}")
+            return ZERO_EXTERNAL_VALUES
+        total = self._fast[0](t_s)
+        for f in self._fast[1:]:
+            total = tuple([a + b for a, b in zip(total, f(t_s), strict=True)])
+        return total
 
     def sample(self, t_s: float) -> ExternalInputs:
         """Sum of the models' samples at ``t_s``."""

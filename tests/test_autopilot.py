@@ -589,3 +589,32 @@ def test_reposition_speed_and_body_rate_target(hover: Flight):
     late = np.array(rates[125:])
     np.testing.assert_allclose(late.mean(axis=0), [0.0, 0.0, 0.5], atol=0.05)
     assert np.abs(late[:, :2]).max() < 0.1
+
+
+def test_the_ekf_step_made_ahead_is_taken_only_for_the_inputs_it_was_made_with():
+    f = Flight()
+    f.run(1.0)  # the filter is running
+    st, ms, t = f.st, f.pending, f.t
+    assert st.ekf is not None and ms
+    ref_state, ref_cmd, _ = f.ap.step(st, ms, t)
+    ahead = f.ap.estimate_ahead(st, ms, t)
+    assert ahead is not None
+    got_state, got_cmd, _ = f.ap.step(st, ms, t, ahead=ahead)
+    for fl in dataclasses.fields(ref_state.estimate):
+        assert np.array_equal(getattr(got_state.estimate, fl.name),
+                              getattr(ref_state.estimate, fl.name))
+    assert np.array_equal(got_state.ekf.x, ref_state.ekf.x)
+    assert np.array_equal(got_state.ekf.P, ref_state.ekf.P)
+    assert np.array_equal(got_cmd.rotor_omega_rad_s, ref_cmd.rotor_omega_rad_s)
+    # taken: a marked result comes out of the step
+    marked = dataclasses.replace(ahead.result[1], pos_ned_m=np.array([1.0, 2.0, -3.0]))
+    taken = dataclasses.replace(ahead, result=(ahead.result[0], marked))
+    assert f.ap.step(st, ms, t, ahead=taken)[0].estimate is marked
+    # not taken when anything it was made with changed: the samples (another list), the
+    # time, the filter or the configuration (a parameter change builds a new autopilot)
+    for args, ap in (((st, list(ms), t), f.ap), ((st, ms, t + 0.004), f.ap),
+                     ((dataclasses.replace(st, ekf=copy.copy(st.ekf)), ms, t), f.ap),
+                     ((st, ms, t), dataclasses.replace(f.ap, ekf_config=copy.copy(
+                         f.ap.ekf_config)))):
+        assert ap.step(*args, ahead=taken)[0].estimate is not marked
+    assert f.ap.estimate_ahead(f.ap.init(0.0), ms, t) is None  # no filter yet

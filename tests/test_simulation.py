@@ -65,6 +65,18 @@ def test_paper_profile_sample_values_equal_sample():
         assert d.sample_values(float(t)) == d.sample(float(t)).values()
 
 
+def test_composite_sample_values_equal_sample():
+    from sitl_plant.disturbances import Composite, PaperProfile, PaperProfileConfig
+    none = Composite([])
+    assert none.sample_values(1.0) == none.sample(1.0).values() == (0.0,) * 18
+    with pytest.raises(ValueError, match="≥ 0"):
+        none.sample_values(-0.1)
+    two = Composite([PaperProfile(PaperProfileConfig(), seed=1, duration_s=25.0),
+                     PaperProfile(PaperProfileConfig(scale=0.5), seed=2, duration_s=25.0)])
+    for t in np.linspace(0.0, 25.0, 397):
+        assert two.sample_values(float(t)) == two.sample(float(t)).values()
+
+
 def test_advance_validates_the_command_once_and_changes_nothing_on_error():
     sc = load_scenario("paper")
     sim = Simulation(sc)

@@ -558,6 +558,18 @@ _SCRATCH = ("events", "p", "v", "eul", "om", "meas_vz", "meas_vz_t", "req_kind",
             "req_omega")
 
 
+@dataclass(frozen=True, slots=True)
+class EkfAhead:
+    """An EKF step made ahead of :meth:`Autopilot.step` (:meth:`Autopilot.estimate_ahead`):
+    its inputs, compared by identity when it is taken, and its result."""
+
+    ekf: EkfState
+    measurements: Sequence[Measurement]
+    t_s: float
+    config: EkfConfig
+    result: tuple[EkfState, StateEstimate]
+
+
 class _Work:
     """Mutable copy of an AutopilotState used inside one call (the input stays untouched).
 
@@ -761,9 +773,28 @@ class Autopilot:
     # The control step
     # =========================================================================================
 
+    def estimate_ahead(self, state: AutopilotState, measurements: Sequence[Measurement],
+                       t_s: float) -> EkfAhead | None:
+        """The EKF step that :meth:`step` will make at ``t_s`` with these samples, made now;
+        pass it to that :meth:`step` as ``ahead``. The lockstep plant makes it while its peer
+        steps: the estimate does not depend on the setpoints the peer sends, only the
+        control does. ``step`` takes it only if the filter, the samples (the same list), the
+        time and the configuration are still the ones it was made with (else, e.g. after a
+        parameter change, it steps the filter itself): the result is the same either way.
+        None if there is no filter yet (its start is left to ``step``)."""
+        ekf = state.ekf
+        t = float(t_s)
+        if ekf is None or not math.isfinite(t):
+            return None
+        t = max(t, ekf.time_s)
+        return EkfAhead(ekf, measurements, t, self.ekf_config,
+                        ekf_step(ekf, measurements, t, self.ekf_config))
+
     def step(self, state: AutopilotState, measurements: Sequence[Measurement],
-             t_s: float) -> tuple[AutopilotState, ActuatorCommand, list[Event]]:
-        """One control step at ``t_s`` with the samples released since the last step.
+             t_s: float, *, ahead: EkfAhead | None = None
+             ) -> tuple[AutopilotState, ActuatorCommand, list[Event]]:
+        """One control step at ``t_s`` with the samples released since the last step
+        (``ahead``: its EKF step made beforehand, see :meth:`estimate_ahead`).
 
         Returns the new state, the rotor command to hold until the next step, and the events.
         Raises ValueError if ``t_s`` is not finite or earlier than the last step.
@@ -775,7 +806,7 @@ class Autopilot:
             raise ValueError(f"Autopilot.step: t_s = {t} is before the last step "
                              f"{state.time_s}")
         w = _Work(state)
-        self._estimate(w, measurements, t)
+        self._estimate(w, measurements, t, ahead)
         est = w.estimate
         w.req_kind = CTL_IDLE if w.armed else CTL_OFF
         if est is not None:
@@ -800,7 +831,8 @@ class Autopilot:
 
     # -- estimation ---------------------------------------------------------------------------
 
-    def _estimate(self, w: _Work, ms: Sequence[Measurement], t: float) -> None:
+    def _estimate(self, w: _Work, ms: Sequence[Measurement], t: float,
+                  ahead: EkfAhead | None = None) -> None:
         for m in ms:
             if isinstance(m, ImuSample):
                 if m.time_s > w.last_imu_s:
@@ -827,7 +859,12 @@ class Autopilot:
             ms = [m for m in ms if m.time_s > t0]
             w.init_att = w.init_pos = None
             w.ekf = ekf
-        w.ekf, w.estimate = ekf_step(w.ekf, ms, max(t, w.ekf.time_s), self.ekf_config)
+        t = max(t, w.ekf.time_s)
+        if (ahead is not None and ahead.ekf is w.ekf and ahead.measurements is ms
+                and ahead.t_s == t and ahead.config is self.ekf_config):
+            w.ekf, w.estimate = ahead.result
+        else:
+            w.ekf, w.estimate = ekf_step(w.ekf, ms, t, self.ekf_config)
 
     def _att_ok(self, st: AutopilotState | _Work, t: float) -> bool:
         return t - st.last_att_s <= self.flight.att_timeout_s

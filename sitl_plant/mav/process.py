@@ -44,6 +44,7 @@ from mavlink_bridge.sched import (
 from mavlink_bridge.signing import SigningConfig, SourceAllowList
 from mavlink_bridge.transport import Transport, TransportError, open_transport
 from mavlink_bridge.urls import parse_endpoint
+from sitl_plant.autopilot.core import EkfAhead
 from sitl_plant.autopilot.geo import GeoPoint
 from sitl_plant.mav import streams, telemetry
 from sitl_plant.mav.server import AutopilotServer, Link
@@ -181,6 +182,7 @@ class PlantProcess:
         self.server.on_params = lambda table: self.sim.set_switches(table.group(SimSwitches))
         self.every = self.scenario.control_every
         self.pending: list = []
+        self._ahead: EkfAhead | None = None  # the next step's EKF step, made ahead (lockstep)
         self._stop: Callable[[], bool] = lambda: False  # run()'s stop flag, for the waits
         self.tlog = TlogWriter(tlog_path, lambda: self.sim.time_s,
                                background=log_thread) if tlog_path else None
@@ -228,7 +230,9 @@ class PlantProcess:
             self._await_peer(t)
         self.server.poll_links(t)
         srv = self.server
-        srv.state, cmd, events = srv.autopilot.step(srv.state, self.pending, t)
+        srv.state, cmd, events = srv.autopilot.step(srv.state, self.pending, t,
+                                                    ahead=self._ahead)
+        self._ahead = None
         for m in self.pending:
             if isinstance(m, ImuSample):
                 srv.imu = m
@@ -246,6 +250,9 @@ class PlantProcess:
             self.truth.write(truth_row_of(*truth, self.sim.plant.airframe))
         if self.tlog is not None:
             self.tlog.flush()
+        if self.peer is not None:
+            # the next step's EKF step (on the samples just released), while the peer steps
+            self._ahead = srv.autopilot.estimate_ahead(srv.state, self.pending, self.sim.time_s)
 
     def _tick_at(self, t: float) -> Callable[[], None]:
         def tick() -> None:
