@@ -203,7 +203,9 @@ class AutopilotServer:
         self._timing = timing_log("plant")
 
     def snapshot(self) -> telemetry.Snapshot:
-        return telemetry.Snapshot(self.autopilot.telemetry(self.state), self.imu)
+        ap, st = self.autopilot, self.state
+        return telemetry.Snapshot.lazy(lambda: ap.telemetry(st), self.imu,
+                                       ap.attitude_telemetry(st))
 
     # ------------------------------------------------------------------ incoming
     def poll_links(self, now_s: float) -> None:

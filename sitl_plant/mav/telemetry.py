@@ -7,7 +7,7 @@ Units follow common.xml (ms, µs, degE7, mm, cm/s, cdeg, mV, cA, ...); rounding 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -49,14 +49,38 @@ SENSORS = (
 PREARM_CHECK = mavlink2.MAV_SYS_STATUS_PREARM_CHECK  # 0x10000000
 
 
-@dataclass(frozen=True, slots=True)
 class Snapshot:
-    """The autopilot's Telemetry and the latest raw IMU sample (for HIGHRES_IMU)."""
+    """The autopilot's Telemetry and the latest raw IMU sample (for HIGHRES_IMU).
 
-    tel: Any
-    imu: ImuSample | None
+    :meth:`lazy` builds the Telemetry on first use of a field other than ``time_boot_s``,
+    ``euler_rad``, ``omega_frd_rad_s`` and ``alt_amsl_m`` (given at once): most control steps
+    publish only ATTITUDE and HIGHRES_IMU, and the whole Telemetry costs ~40 µs."""
 
-    def __getattr__(self, name: str) -> Any:
+    __slots__ = ("_tel", "_make", "imu", "time_boot_s", "euler_rad", "omega_frd_rad_s",
+                 "alt_amsl_m")
+
+    def __init__(self, tel: Any, imu: ImuSample | None) -> None:
+        self._tel, self._make, self.imu = tel, None, imu
+        self.time_boot_s, self.euler_rad = tel.time_boot_s, tel.euler_rad
+        self.omega_frd_rad_s, self.alt_amsl_m = tel.omega_frd_rad_s, tel.position.alt_amsl_m
+
+    @classmethod
+    def lazy(cls, make: Callable[[], Any], imu: ImuSample | None,
+             attitude: tuple[float, Any, Any, float]) -> Snapshot:
+        """``make()`` builds the Telemetry when a field needs it; ``attitude``: its
+        (time_boot_s, euler_rad, omega_frd_rad_s, position.alt_amsl_m), the same values."""
+        snap = cls.__new__(cls)
+        snap._tel, snap._make, snap.imu = None, make, imu
+        snap.time_boot_s, snap.euler_rad, snap.omega_frd_rad_s, snap.alt_amsl_m = attitude
+        return snap
+
+    @property
+    def tel(self) -> Any:
+        if self._tel is None:
+            self._tel = self._make()
+        return self._tel
+
+    def __getattr__(self, name: str) -> Any:  # (only for names that are not slots above)
         return getattr(self.tel, name)
 
 
@@ -175,7 +199,7 @@ def _highres_imu(t: Any) -> Any:
     return mavlink2.MAVLink_highres_imu_message(
         round(t.imu.time_s * 1e6) & (2**64 - 1), float(a[0]), float(a[1]), float(a[2]),
         float(g[0]), float(g[1]), float(g[2]),
-        0.21, 0.0, 0.43, 1013.25, 0.0, float(t.position.alt_amsl_m), 20.0,
+        0.21, 0.0, 0.43, 1013.25, 0.0, float(t.alt_amsl_m), 20.0,
         0b111111 | (1 << 9) | (1 << 11) | (1 << 12), 0)
 
 
