@@ -246,3 +246,34 @@ def test_lockstep_tick_goes_out_with_the_peers_telemetry_before_the_gcs_is_serve
             assert data[4] == packed_before  # its first frame was packed after the tick went
     assert got_gcs.count("ATTITUDE") >= 10  # the GCS still gets its streams
     assert "HEARTBEAT" in got_gcs
+
+
+def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
+    """The server's snapshot builds the autopilot's whole Telemetry only when a message
+    needs more than the kinematic fields: every stream message is the same as from the
+    whole Telemetry, before the estimate exists, on the ground and in flight."""
+    from sitl_plant.mav import telemetry
+    from sitl_plant.mav.telemetry import _BUILDERS, Snapshot
+
+    r = Rig()
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    try:
+        checked = 0
+        for step in range(3):
+            srv = r.proc.server
+            lazy = srv.snapshot()
+            eager = Snapshot(srv.autopilot.telemetry(srv.state), srv.imu)
+            for mid in _BUILDERS:
+                a, b = telemetry.build(mid, lazy), telemetry.build(mid, eager)
+                assert (a is None) == (b is None), mid
+                if a is not None:
+                    assert a.pack(mav) == b.pack(mav), a.get_type()
+                    checked += 1
+            if step == 0:
+                r.run(1.0)
+                r.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0)
+                r.command(M.MAV_CMD_NAV_TAKEOFF)
+            r.run(3.0)
+        assert checked >= 3 * (len(_BUILDERS) - 2)
+    finally:
+        r.close()

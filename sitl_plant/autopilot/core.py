@@ -1914,15 +1914,18 @@ class Autopilot:
     # Telemetry
     # =========================================================================================
 
-    def attitude_telemetry(self, state: AutopilotState
-                           ) -> tuple[float, np.ndarray, np.ndarray, float]:
-        """(time_boot_s, euler_rad, omega_frd_rad_s, position.alt_amsl_m) of
-        :meth:`telemetry` (the same values), without building the rest."""
+    def kinematic_telemetry(self, state: AutopilotState
+                            ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                       float]:
+        """(time_boot_s, pos_ned_m, vel_ned_m_s, euler_rad, omega_frd_rad_s,
+        position.alt_amsl_m) of :meth:`telemetry` (the same values), without the rest."""
         t = state.time_s if state.time_s == state.time_s else state.boot_time_s
         est = state.estimate
         if est is None:
-            return t - state.boot_time_s, np.zeros(3), np.zeros(3), state.home.alt_amsl_m
-        return (t - state.boot_time_s, np.array(est.euler_rad), np.array(est.omega_frd_rad_s),
+            return (t - state.boot_time_s, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
+                    state.home.alt_amsl_m)
+        return (t - state.boot_time_s, np.array(est.pos_ned_m), np.array(est.vel_ned_m_s),
+                np.array(est.euler_rad), np.array(est.omega_frd_rad_s),
                 self._proj.ref.alt_amsl_m - float(est.pos_ned_m[2]))
 
     def telemetry(self, state: AutopilotState) -> Telemetry:

@@ -205,7 +205,7 @@ class AutopilotServer:
     def snapshot(self) -> telemetry.Snapshot:
         ap, st = self.autopilot, self.state
         return telemetry.Snapshot.lazy(lambda: ap.telemetry(st), self.imu,
-                                       ap.attitude_telemetry(st))
+                                       ap.kinematic_telemetry(st))
 
     # ------------------------------------------------------------------ incoming
     def poll_links(self, now_s: float) -> None:
@@ -472,10 +472,11 @@ class AutopilotServer:
             for link in self.links:
                 link.conn.send(m)
         snap = self.snapshot()
-        if snap.mission_total and 0 <= snap.mission_seq < snap.mission_total \
-                and snap.mission_seq != self.missions.current_seq:
-            self.missions.set_current_seq(snap.mission_seq)  # the executor advanced
-        mc = (snap.mission_seq, snap.mission_total, snap.mission_state)
+        st = self.state  # (the snapshot's mission fields, read without building it all)
+        seq, total = st.mission_seq, len(st.mission)
+        if total and 0 <= seq < total and seq != self.missions.current_seq:
+            self.missions.set_current_seq(seq)  # the executor advanced
+        mc = (seq, total, st.mission_state)
         changed = mc != self._last_mission_current
         self._last_mission_current = mc
         return snap, changed

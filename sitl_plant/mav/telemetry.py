@@ -53,25 +53,30 @@ class Snapshot:
     """The autopilot's Telemetry and the latest raw IMU sample (for HIGHRES_IMU).
 
     :meth:`lazy` builds the Telemetry on first use of a field other than ``time_boot_s``,
-    ``euler_rad``, ``omega_frd_rad_s`` and ``alt_amsl_m`` (given at once): most control steps
-    publish only ATTITUDE and HIGHRES_IMU, and the whole Telemetry costs ~40 µs."""
+    ``pos_ned_m``, ``vel_ned_m_s``, ``euler_rad``, ``omega_frd_rad_s`` and ``alt_amsl_m``
+    (given at once): most control steps publish only ATTITUDE, HIGHRES_IMU and
+    LOCAL_POSITION_NED, and the whole Telemetry costs ~40 µs."""
 
-    __slots__ = ("_tel", "_make", "imu", "time_boot_s", "euler_rad", "omega_frd_rad_s",
-                 "alt_amsl_m")
+    __slots__ = ("_tel", "_make", "imu", "time_boot_s", "pos_ned_m", "vel_ned_m_s",
+                 "euler_rad", "omega_frd_rad_s", "alt_amsl_m")
 
     def __init__(self, tel: Any, imu: ImuSample | None) -> None:
         self._tel, self._make, self.imu = tel, None, imu
-        self.time_boot_s, self.euler_rad = tel.time_boot_s, tel.euler_rad
-        self.omega_frd_rad_s, self.alt_amsl_m = tel.omega_frd_rad_s, tel.position.alt_amsl_m
+        self.time_boot_s, self.pos_ned_m, self.vel_ned_m_s = (tel.time_boot_s, tel.pos_ned_m,
+                                                              tel.vel_ned_m_s)
+        self.euler_rad, self.omega_frd_rad_s = tel.euler_rad, tel.omega_frd_rad_s
+        self.alt_amsl_m = tel.position.alt_amsl_m
 
     @classmethod
     def lazy(cls, make: Callable[[], Any], imu: ImuSample | None,
-             attitude: tuple[float, Any, Any, float]) -> Snapshot:
-        """``make()`` builds the Telemetry when a field needs it; ``attitude``: its
-        (time_boot_s, euler_rad, omega_frd_rad_s, position.alt_amsl_m), the same values."""
+             kinematics: tuple[float, Any, Any, Any, Any, float]) -> Snapshot:
+        """``make()`` builds the Telemetry when a field needs it; ``kinematics``: its
+        (time_boot_s, pos_ned_m, vel_ned_m_s, euler_rad, omega_frd_rad_s,
+        position.alt_amsl_m), the same values."""
         snap = cls.__new__(cls)
         snap._tel, snap._make, snap.imu = None, make, imu
-        snap.time_boot_s, snap.euler_rad, snap.omega_frd_rad_s, snap.alt_amsl_m = attitude
+        (snap.time_boot_s, snap.pos_ned_m, snap.vel_ned_m_s, snap.euler_rad,
+         snap.omega_frd_rad_s, snap.alt_amsl_m) = kinematics
         return snap
 
     @property
