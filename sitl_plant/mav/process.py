@@ -227,8 +227,11 @@ class PlantProcess:
                 # answers without stepping again)
                 self._expected_ns = round(t * 1e9)
                 self._send_tick()
-            self._await_peer(t)
-        self.server.poll_links(t)
+            polled = self._await_peer(t)
+        else:
+            polled = False
+        if not polled:  # (the wait polled the links as the peer's answer came: nothing new)
+            self.server.poll_links(t)
         srv = self.server
         srv.state, cmd, events = srv.autopilot.step(srv.state, self.pending, t,
                                                     ahead=self._ahead)
@@ -285,14 +288,16 @@ class PlantProcess:
         srv.timesync_replies.clear()
         return ok
 
-    def _await_peer(self, t: float) -> None:
+    def _await_peer(self, t: float) -> bool:
+        """Wait for the peer's answer to the last tick (see :meth:`control_step`); True if the
+        links were polled just now, when the answer came."""
         if self._answered():
             self.peer_engaged = True
-            return
+            return False
         first = not self.peer_engaged and self.peer_stalls == 0
         if not self.peer_engaged and not first:
             if not self._revived:
-                return  # stalled before: not waited for until it answers again
+                return False  # stalled before: not waited for until it answers again
             self._revived = False
             self.peer_engaged = True
             self.peer_reengaged += 1
@@ -308,7 +313,7 @@ class PlantProcess:
         beat = wall0
         while True:
             if self._stop():  # SIGINT/SIGTERM while waiting: stop now, not at the timeout
-                return
+                return False
             fds = self.filenos()
             now = time.monotonic()
             wait = min(deadline, resend) - now
@@ -317,7 +322,7 @@ class PlantProcess:
             self.server.poll_links(t)
             if self._answered():
                 self.peer_engaged = True
-                return
+                return True
             now = time.monotonic()
             if now >= deadline:
                 break
@@ -336,6 +341,7 @@ class PlantProcess:
         sysid, compid = self.peer  # type: ignore[misc]
         self.log(f"sitl-plant: lockstep peer {sysid}/{compid} did not answer within "
                  f"{deadline - wall0:g} s at t = {t:.3f} s: going on without it")
+        return False
 
     def filenos(self) -> list[int]:
         out: list[int] = []
