@@ -47,7 +47,7 @@ same as without a ground.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -222,7 +222,8 @@ class Plant:
 
     __slots__ = ("_airframe", "_actuators", "_ground_z_m", "_n", "_m", "_inv_m", "_j",
                  "_inv_j", "_gyro", "_clin", "_cquad", "_eff", "_wmin", "_wmax", "_tau_up",
-                 "_tau_down", "_deriv", "_yaw_arm", "_eff_cols", "_lag", "_jit")
+                 "_tau_down", "_deriv", "_yaw_arm", "_eff_cols", "_lag", "_jit",
+                 "_steps_kernel")
 
     def __init__(self, airframe: Airframe, actuators: ActuatorModel = "rotors",
                  ground_z_m: float | None = None, *, jit: bool = True) -> None:
@@ -369,6 +370,41 @@ class Plant:
                                  (tx2, ty2, tz2), False)))
         return self._flat_step_py(y0, w0, checked_cmd, checked_ext, dt_s)
 
+    def flat_steps(self, y0: list[float], w0: list[float], checked_cmd: tuple,
+                   checked_exts: Sequence[tuple], dt_s: float
+                   ) -> tuple[list[float], list[float], tuple | None, int]:
+        """Up to ``len(checked_exts)`` :meth:`flat_step` calls in one call of the compiled
+        kernel (step ``j`` under ``checked_exts[j]``, the command held): for callers that read
+        nothing between the steps. Returns ``(y, w, pending, done)``: the state after the
+        ``done`` steps made, and the last one's ``pending`` — ``done`` < the count (``pending``
+        None) at the first step that is not free flight, which the caller then makes with
+        :meth:`flat_step`. The same arithmetic as ``done`` calls of :meth:`flat_step`. Without
+        the kernel (``jit=False``, ideal actuators) it makes none (``done`` 0)."""
+        jit = self._jit
+        m = len(checked_exts)
+        if jit is None or m == 0 or not 0.0 < dt_s < math.inf:
+            return y0, w0, None, 0
+        kern, par, eff, out, n = jit
+        c, aext = checked_exts[0]
+        inp = np.array(y0 + w0 + checked_cmd[1] + list(c) + list(aext))
+        exts = np.array([(*c, *a) for c, a in checked_exts])
+        done = self._steps_kernel(inp, exts, eff, par, float(dt_s), out)
+        if done < m:
+            y = inp.tolist()
+            return y[0:13], y[13:13 + n], None, done
+        o = out.tolist()
+        c, aext = checked_exts[-1]
+        im = self._inv_m
+        ix, iy, iz = self._inv_j
+        aex, aey, aez = aext
+        k = 14 + n
+        f2, tx2, ty2, tz2 = o[k + 8:k + 12]
+        u2 = (f2 * im, tx2 * ix + aex, ty2 * iy + aey, tz2 * iz + aez)
+        vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = o[4:14]
+        return (o[1:14], o[14:k],
+                (False, (vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u2, c, f2,
+                         (tx2, ty2, tz2), False)), m)
+
     def _jit_setup(self) -> tuple:
         from sitl_plant import physics_jit as pj  # noqa: PLC0415 - numba only when stepped
 
@@ -389,6 +425,8 @@ class Plant:
         rest = np.zeros(13 + 2 * self._n + 12)
         rest[6] = 1.0  # q_w (state p, v, q, ω): a valid state at rest
         kern(rest, eff, par, 1e-3, out)
+        self._steps_kernel = pj.steps_kernel()
+        self._steps_kernel(rest.copy(), np.zeros((1, 12)), eff, par, 1e-3, out)
         return kern, par, eff, out, self._n
 
     def _flat_step_py(self, y0: list[float], w0: list[float], checked_cmd: tuple,

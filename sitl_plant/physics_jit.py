@@ -202,3 +202,38 @@ def kernel() -> Callable[..., Any]:
     import numba  # noqa: PLC0415 - deferred: ~0.3 s to import, only plants that step need it
 
     return numba.njit(cache=True, nogil=True)(_step_py)
+
+
+def _steps_py(inp: np.ndarray, exts: np.ndarray, eff: np.ndarray, par: np.ndarray, h: float,
+              out: np.ndarray) -> int:
+    """Up to ``len(exts)`` free-flight steps of :func:`_step_py` in one call: step ``j`` runs
+    with the external constants ``exts[j]`` (c (9), then ω̇ (3)), and its end state becomes the
+    next one's start (``inp``'s state and rotor speeds, updated in place). Stops at the first
+    step that is not free flight (contact, non-finite): returns the number of steps done,
+    ``inp`` then holds the state before that step. ``out`` is the last step's, as for one
+    step. The same arithmetic as that many calls of the one-step kernel."""
+    n = eff.shape[0]
+    k = 13 + 2 * n
+    for j in range(exts.shape[0]):
+        for i in range(12):
+            inp[k + i] = exts[j, i]
+        _STEP(inp, eff, par, h, out)
+        if out[0] != ST_FREE:
+            return j
+        for i in range(13 + n):
+            inp[i] = out[1 + i]
+    return exts.shape[0]
+
+
+_STEP: Any = None  # the compiled one-step kernel, called by the compiled _steps_py
+
+
+@lru_cache(maxsize=1)
+def steps_kernel() -> Callable[..., Any]:
+    """The compiled multi-step kernel (:func:`_steps_py`; cached on disk as :func:`kernel`)."""
+    import numba  # noqa: PLC0415
+
+    global _STEP
+    _STEP = kernel()
+    return numba.njit(cache=True, nogil=True)(_steps_py)
+

@@ -271,6 +271,15 @@ class SensorSuite:
         return _ro(self._bias[15:18])
 
     @property
+    def next_sample_s(self) -> float:
+        """:meth:`poll` takes no sample for ``t_s`` below this. A caller may skip the polls
+        before it and poll once later: the samples released meanwhile come then, in the
+        same order (release time, then the order taken), and none was taken late."""
+        if not self._started:
+            return -math.inf
+        return min(self._next_sample) - _TIME_EPS_S
+
+    @property
     def pending(self) -> int:
         """Samples taken but not yet released."""
         return len(self._queue)

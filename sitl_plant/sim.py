@@ -156,9 +156,56 @@ class Simulation:
         return self.sensors.poll((i + 1) * self.dt_s, self._get_state, self._get_output)
 
     def advance(self, cmd: ActuatorCommand, n_steps: int) -> list[Measurement]:
-        """``n_steps`` physics steps under the held ``cmd``; the samples released meanwhile."""
+        """``n_steps`` physics steps under the held ``cmd``; the samples released meanwhile.
+
+        Steps after which the sensors take no sample run together in one call of the
+        compiled kernel (:meth:`Plant.flat_steps`), the sensors polled after the last: the
+        same steps and samples, without the interpreter's cost per step."""
         checked = self.plant.check_command(cmd)  # once: the command is held
         released: list[Measurement] = []
-        for _ in range(n_steps):
+        k = 0
+        while k < n_steps:
+            m = self._quiet_steps(n_steps - k)
+            if m > 1:
+                k += self._batch(checked, m)
             released.extend(self._step(checked))
+            k += 1
         return released
+
+    def _quiet_steps(self, most: int) -> int:
+        """How many of the next ``most`` steps end before the sensors' next sample, plus one
+        (the batch's last step, after which they are polled as usual: what was released
+        meanwhile comes then, in the same order)."""
+        nxt = self.sensors.next_sample_s
+        i = self.step_index - self._i0
+        dt = self.dt_s
+        m = 1
+        while m < most and (i + m) * dt < nxt:  # step i + m - 1 ends at (i + m) dt
+            m += 1
+        return m
+
+    def _batch(self, checked: tuple, m: int) -> int:
+        """Make up to ``m - 1`` steps (all but the batch's last, which :meth:`_step` makes and
+        after which the sensors are polled) in one kernel call; returns the number made (fewer
+        at a step that is not free flight: :meth:`_step` makes that one)."""
+        i0 = self.step_index - self._i0
+        dt = self.dt_s
+        exts, values = [], ZERO_EXTERNAL_VALUES
+        d = self.disturbance
+        sample_values = getattr(d, "sample_values", None)
+        for j in range(m - 1):
+            ts = (i0 + j) * dt - self.scenario_start_s
+            if ts >= 0.0:
+                values = sample_values(ts) if sample_values is not None else \
+                    d.sample(ts).values()
+                exts.append(self.plant.check_external(values))
+            else:
+                values = ZERO_EXTERNAL_VALUES
+                exts.append(self._zero_checked)
+        y, w, pending, done = self.plant.flat_steps(self._y, self._w, checked, exts, dt)
+        if done:
+            self._y, self._w = y, w
+            self._pending = pending  # (None after an early stop: _step comes next)
+            self._state = self._output = self._ext = None
+            self.step_index += done
+        return done

@@ -88,3 +88,68 @@ def test_advance_validates_the_command_once_and_changes_nothing_on_error():
     assert _vec(sim.state) == before and sim.step_index == 0
     sim.advance(cmd, 4)
     assert sim.step_index == 4
+
+
+@pytest.mark.parametrize("ground", [False, True])
+def test_advance_batches_quiet_steps_and_flies_the_same_bit_for_bit(ground):
+    """advance() runs the physics steps after which the sensors have nothing to do in one
+    kernel call (Plant.flat_steps): the same states, outputs and samples as plant.step and
+    sensors.poll step by step, through the pre-roll, the disturbances and ground contact."""
+    sc = load_scenario("paper")
+    kw = {"ground_z_m": -4.9} if ground else {}
+    sim = Simulation(sc, preroll_steps=40, **kw)
+    ctrl = build_controller("pid", sc)
+    st = ctrl.init(truth_estimate(0.0, sim.state))
+    plant = sim.plant
+    dist = sc.disturbance(seed=sim.seed)
+    sensors = SensorSuite(sc.sensors, seed=np.random.SeedSequence([sim.seed, 1]))
+    s_ref = sim.state
+    o_ref = None
+    batched = 0
+    flat_steps = plant.flat_steps
+
+    def counting(*a, **k):
+        nonlocal batched
+        res = flat_steps(*a, **k)
+        batched += res[3]
+        return res
+
+    sim.plant = _Counting(plant, counting)
+    landed = False
+    for k in range(300):
+        st, out = ctrl.step(st, truth_estimate(sim.time_s, sim.state),
+                            sc.trajectory.sample(max(sim.time_s, 0.0)), sc.control_dt_s)
+        cmd = out.command
+        if ground and k > 25:  # idle the rotors: it falls onto the ground
+            cmd = dataclasses.replace(cmd, rotor_omega_rad_s=np.full(8, 200.0))
+        released_ref = []
+        t0 = sim.time_s
+        for j in range(sc.control_every):
+            t = (sim.step_index - sim._i0 + j) * sim.dt_s
+            ext = dist.sample(t) if t >= 0.0 else sim.ext
+            s_ref, o_ref = plant.step(s_ref, cmd, ext, sim.dt_s)
+            released_ref += sensors.poll((sim.step_index - sim._i0 + j + 1) * sim.dt_s,
+                                         s_ref, o_ref)
+            landed = landed or bool(o_ref.on_ground)
+        assert sim.time_s == t0
+        released = sim.advance(cmd, sc.control_every)
+        assert _vec(sim.state) == _vec(s_ref), k
+        for f in dataclasses.fields(PlantOutput):
+            assert np.array_equal(getattr(sim.output, f.name), getattr(o_ref, f.name)), f.name
+        assert len(released) == len(released_ref), k
+        for a, b in zip(released, released_ref, strict=True):
+            assert type(a) is type(b) and a.time_s == b.time_s
+            for f in dataclasses.fields(a):
+                assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
+    assert landed == ground
+    assert batched > (100 if ground else 300)  # through the batch, not one by one
+
+
+class _Counting:
+    """A plant whose flat_steps is wrapped (the Plant has slots: it cannot be patched)."""
+
+    def __init__(self, plant, flat_steps) -> None:
+        self._plant, self.flat_steps = plant, flat_steps
+
+    def __getattr__(self, name):
+        return getattr(self._plant, name)
