@@ -43,6 +43,7 @@ def main() -> int:
         ("step_costs", []),
         ("plant_costs", []),
         ("companion_cycle", []),
+        ("jitter_floor", []),
         ("realtime_factor", []),
         ("rotorpy_anchor", []),
         ("batch_throughput", ["--full"] if args.full else []),

@@ -1,0 +1,64 @@
+#!/usr/bin/env python3
+"""What this machine does to a fixed piece of Python work: its p99 against its median.
+
+    .venv/bin/python benchmarks/jitter_floor.py [--n 3000] [--work-us 140]
+
+The companion-cycle floor is a p99 (≤ 200 µs). This times one fixed loop of pure-Python
+arithmetic (no allocation after the first call, the collector off, no I/O), sized to about
+``--work-us`` µs, ``--n`` times: back to back, and with a 4 ms sleep before each (as a 250 Hz
+loop waits for its next sample). Its spread is the machine's, not the code's: interrupts,
+the hypervisor, caches and clocks after a sleep. A cycle of median m can expect a p99 near
+m times the ratio printed here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+
+import numpy as np
+
+
+def _work(n: int) -> float:
+    s = 0.0
+    for i in range(n):
+        s += i * 0.5
+    return s
+
+
+def _iterations_for(work_us: float) -> int:
+    """Loop length that takes about ``work_us`` µs here (median of a few trials)."""
+    n = 1000
+    trials = []
+    for _ in range(21):
+        t0 = time.perf_counter()
+        _work(n)
+        trials.append(time.perf_counter() - t0)
+    per_iter = float(np.median(trials)) / n
+    return max(1, round(work_us * 1e-6 / per_iter))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=3000)
+    ap.add_argument("--work-us", type=float, default=140.0)
+    args = ap.parse_args()
+    gc.disable()
+    iters = _iterations_for(args.work_us)
+    for label, pause_s in (("back to back", 0.0), ("after a 4 ms sleep", 0.004)):
+        ts = np.empty(args.n)
+        for k in range(args.n):
+            if pause_s:
+                time.sleep(pause_s)
+            t0 = time.perf_counter()
+            _work(iters)
+            ts[k] = time.perf_counter() - t0
+        us = ts * 1e6
+        p50, p90, p99 = np.percentile(us, [50, 90, 99])
+        print(f"fixed work, {label:18s}: p50 {p50:6.0f} µs  p90 {p90:6.0f}  p99 {p99:6.0f}  "
+              f"max {us.max():6.0f}  p99/p50 {p99 / p50:.2f}")
+
+
+if __name__ == "__main__":
+    main()
