@@ -318,8 +318,10 @@ class PlantProcess:
             now = time.monotonic()
             wait = min(deadline, resend) - now
             if fds and wait > 0:
-                select.select(fds, [], [], wait)
-            self.server.poll_links(t)
+                ready = select.select(fds, [], [], wait)[0]
+                self.server.poll_links(t, ready=ready)
+            else:
+                self.server.poll_links(t)
             if self._answered():
                 self.peer_engaged = True
                 return True

@@ -208,9 +208,16 @@ class AutopilotServer:
                                        ap.kinematic_telemetry(st))
 
     # ------------------------------------------------------------------ incoming
-    def poll_links(self, now_s: float) -> None:
+    def poll_links(self, now_s: float, ready: Collection[int] | None = None) -> None:
+        """Read and handle what arrived on every link; ``ready``: the file descriptors
+        ``select`` found readable (links with descriptors, none of them ready, are skipped:
+        a read of an empty socket costs a system call and an exception)."""
         self._now_s = now_s
         for link in self.links:
+            if ready is not None:
+                fds = link.conn.transport.filenos()
+                if fds and not any(fd in ready for fd in fds):
+                    continue
             for rm in link.conn.poll(0.0):
                 try:
                     self._dispatch(link, rm, now_s)
