@@ -157,15 +157,17 @@ def test_companion_aborts_when_the_plant_dies(tmp_path):
                 (tmp_path / "companion.log").read_text()[-1500:]
             time.sleep(0.1)
         time.sleep(0.5)
+        # from the kill, not from the reaping: tearing down the plant (~200 MiB with numba)
+        # took 20 ms once, while the companion's 5 s count starts at the last tick it read
+        killed = time.monotonic()
         os.killpg(plant.pid, signal.SIGKILL)
         plant.wait()
-        killed = time.monotonic()
         code = comp.wait(timeout=30)
         took = time.monotonic() - killed
         text = (tmp_path / "companion.log").read_text()
         assert code == 1, text[-1500:]
         assert "heartbeat lost" in text and "aborted" in text
-        assert 5.0 <= took <= 15.0, took
+        assert 4.95 <= took <= 15.0, took  # 5 s after the last tick (sent at most ms after)
     finally:
         kill_groups(*(p for p in (comp, bridge, plant) if p is not None))
 
