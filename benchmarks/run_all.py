@@ -49,6 +49,7 @@ def main() -> int:
         ("batch_throughput", ["--full"] if args.full else []),
         ("lockstep_factor", []),
         ("lockstep_factor", ["--direct"]),
+        ("lockstep_timeline", []),
         ("realtime_loop", rt),
         ("realtime_loop", [*rt, "--direct"]),
     ]
