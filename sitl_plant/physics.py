@@ -357,18 +357,24 @@ class Plant:
             wcs = checked_cmd[1]
             kern(np.array(y0 + w0 + wcs + list(c) + list(aext)), eff, par, float(dt_s), out)
             if out[0] == 0.0:  # free flight (else contact, or non-finite: the Python path)
-                o = out.tolist()
-                im = self._inv_m
-                ix, iy, iz = self._inv_j
-                aex, aey, aez = aext
-                k = 14 + n
-                f2, tx2, ty2, tz2 = o[k + 8:k + 12]
-                u2 = (f2 * im, tx2 * ix + aex, ty2 * iy + aey, tz2 * iz + aez)
-                vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = o[4:14]
-                return (o[1:14], o[14:k],
-                        (False, (vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u2, c, f2,
-                                 (tx2, ty2, tz2), False)))
+                return self._kernel_result(out, n, checked_ext)
         return self._flat_step_py(y0, w0, checked_cmd, checked_ext, dt_s)
+
+    def _kernel_result(self, out: np.ndarray, n: int, checked_ext: tuple
+                       ) -> tuple[list[float], list[float], tuple]:
+        """``(y, w, pending)`` of a free-flight kernel step from its ``out`` vector, made under
+        ``checked_ext``."""
+        o = out.tolist()
+        c, (aex, aey, aez) = checked_ext
+        im = self._inv_m
+        ix, iy, iz = self._inv_j
+        k = 14 + n
+        f2, tx2, ty2, tz2 = o[k + 8:k + 12]
+        u2 = (f2 * im, tx2 * ix + aex, ty2 * iy + aey, tz2 * iz + aez)
+        vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = o[4:14]
+        return (o[1:14], o[14:k],
+                (False, (vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u2, c, f2,
+                         (tx2, ty2, tz2), False)))
 
     def flat_steps(self, y0: list[float], w0: list[float], checked_cmd: tuple,
                    checked_exts: Sequence[tuple], dt_s: float
@@ -392,18 +398,7 @@ class Plant:
         if done < m:
             y = inp.tolist()
             return y[0:13], y[13:13 + n], None, done
-        o = out.tolist()
-        c, aext = checked_exts[-1]
-        im = self._inv_m
-        ix, iy, iz = self._inv_j
-        aex, aey, aez = aext
-        k = 14 + n
-        f2, tx2, ty2, tz2 = o[k + 8:k + 12]
-        u2 = (f2 * im, tx2 * ix + aex, ty2 * iy + aey, tz2 * iz + aez)
-        vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = o[4:14]
-        return (o[1:14], o[14:k],
-                (False, (vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u2, c, f2,
-                         (tx2, ty2, tz2), False)), m)
+        return (*self._kernel_result(out, n, checked_exts[-1]), m)
 
     def _jit_setup(self) -> tuple:
         from sitl_plant import physics_jit as pj  # noqa: PLC0415 - numba only when stepped

@@ -138,16 +138,20 @@ class Simulation:
         end. A non-finite command raises ValueError and changes nothing."""
         return self._step(self.plant.check_command(cmd))
 
+    def _external(self, i: int) -> tuple[tuple[float, ...], tuple]:
+        """The external input values of step ``i`` (counted from the end of the pre-roll)
+        and their checked form for the plant (zero before the scenario starts)."""
+        ts = i * self.dt_s - self.scenario_start_s
+        if ts < 0.0:
+            return ZERO_EXTERNAL_VALUES, self._zero_checked
+        d = self.disturbance
+        sample_values = getattr(d, "sample_values", None)  # the models' scalar fast path
+        values = sample_values(ts) if sample_values is not None else d.sample(ts).values()
+        return values, self.plant.check_external(values)
+
     def _step(self, checked_cmd: tuple) -> list[Measurement]:
         i = self.step_index - self._i0
-        ts = i * self.dt_s - self.scenario_start_s
-        if ts >= 0.0:
-            d = self.disturbance
-            sample_values = getattr(d, "sample_values", None)  # the models' scalar fast path
-            values = sample_values(ts) if sample_values is not None else d.sample(ts).values()
-            checked_ext = self.plant.check_external(values)
-        else:
-            values, checked_ext = ZERO_EXTERNAL_VALUES, self._zero_checked
+        values, checked_ext = self._external(i)
         self._y, self._w, self._pending = self.plant.flat_step(self._y, self._w, checked_cmd,
                                                                checked_ext, self.dt_s)
         self._state = self._output = self._ext = None
@@ -189,20 +193,8 @@ class Simulation:
         after which the sensors are polled) in one kernel call; returns the number made (fewer
         at a step that is not free flight: :meth:`_step` makes that one)."""
         i0 = self.step_index - self._i0
-        dt = self.dt_s
-        exts, values = [], ZERO_EXTERNAL_VALUES
-        d = self.disturbance
-        sample_values = getattr(d, "sample_values", None)
-        for j in range(m - 1):
-            ts = (i0 + j) * dt - self.scenario_start_s
-            if ts >= 0.0:
-                values = sample_values(ts) if sample_values is not None else \
-                    d.sample(ts).values()
-                exts.append(self.plant.check_external(values))
-            else:
-                values = ZERO_EXTERNAL_VALUES
-                exts.append(self._zero_checked)
-        y, w, pending, done = self.plant.flat_steps(self._y, self._w, checked, exts, dt)
+        exts = [self._external(i0 + j)[1] for j in range(m - 1)]
+        y, w, pending, done = self.plant.flat_steps(self._y, self._w, checked, exts, self.dt_s)
         if done:
             self._y, self._w = y, w
             self._pending = pending  # (None after an early stop: _step comes next)

@@ -437,28 +437,27 @@ class AutopilotServer:
         with their telemetry). The lockstep plant sends its peer's tick there, so that the
         peer starts its step while the plant packs the ground station's telemetry."""
         links = self.links
+        now = [link for link in links if not first or link.name in first]
+        later = [link for link in links if first and link.name not in first]
         for link in links:
             link.conn.hold()
-        written: list[Link] = []
+        unwritten = links
         built: dict[int, Any] = {}  # one message per id and step, packed for each link
         try:
             snap, changed = self._publish_common(now_s, events)
-            now = [link for link in links if not first or link.name in first]
-            later = [link for link in links if first and link.name not in first]
             for link in now:
                 self._serve(link, now_s, snap, changed, built)
             if then is not None:
                 then()
             if later:
                 for link in now:
-                    written.append(link)
                     link.conn.flush()
+                unwritten = later
                 for link in later:
                     self._serve(link, now_s, snap, changed, built)
         finally:
-            for link in links:
-                if not any(link is w for w in written):
-                    link.conn.flush()
+            for link in unwritten:
+                link.conn.flush()
         if self._timing is not None:
             att = built.get(streams.ATTITUDE)
             self._timing.row("p", now_s, -1 if att is None else att.time_boot_ms,
