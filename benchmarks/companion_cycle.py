@@ -33,6 +33,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--mode", default="motors", choices=("motors", "attitude"))
+    ap.add_argument("--all-streams", action="store_true",
+                    help="keep the autopilot's whole onboard stream set (a shared link); "
+                         "default: the companion stops what it does not read, as sitl-flight "
+                         "runs it on a link of its own")
     args = ap.parse_args()
     k = [0]
 
@@ -42,7 +46,8 @@ def main() -> None:
     a, b = MemoryTransport.pair(clock=now)
     proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
                         home=GeoPoint(*PX4_HOME), transports={"onboard": a}, log=lambda s: None)
-    comp = Companion(b, CompanionConfig(mode=args.mode, controller="ndob", duration_s=None),
+    comp = Companion(b, CompanionConfig(mode=args.mode, controller="ndob", duration_s=None,
+                                        stop_unread_streams=not args.all_streams),
                      clock=now, log=lambda s: None)
     try:
         while comp.phase is not Phase.FLY:
@@ -65,7 +70,9 @@ def main() -> None:
     finally:
         proc.close()
     us = cycle * 1e6
-    print(f"companion cycle ({args.mode}, NDOB, FLY, {args.steps} steps, warm, one process): "
+    streams = "all onboard streams" if args.all_streams else "unread streams stopped"
+    print(f"companion cycle ({args.mode}, NDOB, FLY, {streams}, {args.steps} steps, warm, "
+          "one process): "
           f"p50 {np.percentile(us, 50):.0f} µs, p99 {np.percentile(us, 99):.0f} µs, "
           f"max {us.max():.0f} µs")
 

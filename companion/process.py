@@ -63,6 +63,7 @@ from companion.linkhealth import (
     LinkHealthState,
 )
 from companion.mavlink.link import CompanionLink, LinkUpdate, companion_connection
+from companion.mavlink.mission_client import READS as MISSION_CLIENT_READS
 from companion.mavlink.mission_client import (
     DownloadPhase,
     MissionClient,
@@ -119,6 +120,11 @@ _ID_TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
 _ID_GPS_GLOBAL_ORIGIN = M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 _ID_EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
+# what the companion reads from the autopilot besides CompanionLink's own (stop_unread)
+_READS = frozenset((_ID_TIMESYNC, _ID_GPS_GLOBAL_ORIGIN, _ID_EXTENDED_SYS_STATE,
+                    *MISSION_CLIENT_READS, *(M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+                                             M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+                                             M.MAVLINK_MSG_ID_PARAM_SET)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +153,9 @@ class CompanionConfig:
     mission_acc_m_s2: float = 1.0
     # link health thresholds (companion/linkhealth.py); None: not monitored
     link_health: LinkHealthParams | None = LinkHealthParams()
+    # the link is the companion's own (PX4's TELEM2, onboard mode): stop the autopilot's
+    # streams it does not read (CompanionLink stop_unread); never on a shared link
+    stop_unread_streams: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -193,7 +202,8 @@ class Companion:
         self._lockstep = False
         self.link = CompanionLink(
             companion_connection(transport, clock=clock or self._clock, signing=signing,
-                                 allow_sources=allow_sources, log=self._log), log=self._log)
+                                 allow_sources=allow_sources, log=self._log), log=self._log,
+            stop_unread=_READS if config.stop_unread_streams else None)
         self._wall_clock = clock is None
         self.airframe = load_airframe(config.airframe)
         self.vehicle = vehicle_model(self.airframe)
@@ -787,6 +797,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="after an abort because the autopilot was lost, wait for it again "
                         "and fly again (a fresh start: OFFBOARD, arm, climb, fly), until "
                         "stopped; the n-th session after the first logs to CSV.n")
+    p.add_argument("--stop-unread-streams", action="store_true",
+                   help="the link is the companion's own (as PX4's TELEM2 in onboard mode): "
+                        "stop the autopilot's streams it does not read (SET_MESSAGE_INTERVAL "
+                        "-1), most of what it would decode each step; not on a link shared "
+                        "with a ground station, which would lose them")
     p.add_argument("--no-link-health", action="store_true",
                    help="do not monitor the link (TIMESYNC round trip, sample loss and gaps; "
                         "by default a degraded link hands back to Hold)")
@@ -853,7 +868,8 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
                            duration_s=args.duration, start_at_s=args.start_at,
                            mission_speed_m_s=args.speed,
                            handback=Mode.HOLD if args.handback == "hold" else Mode.LAND,
-                           link_health=link_health_from_args(args), **kw)
+                           link_health=link_health_from_args(args),
+                           stop_unread_streams=args.stop_unread_streams, **kw)
 
 
 def _reason(comp: Companion) -> str:

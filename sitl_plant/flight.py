@@ -241,6 +241,9 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
         comp += ["--gains", source]
     if not realtime:
         comp.append("--lockstep")
+    if direct or not (realtime or gcs_url):
+        # nothing else reads the companion's path (no ground station on the bridge)
+        comp.append("--stop-unread-streams")
     comp += list(companion_args)
     if rt_priority is not None:
         for cmd in (plant, bridge, comp):

@@ -5,6 +5,7 @@ mission download over a lossy link, the setpoint encoders through pymavlink's de
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +16,8 @@ from companion.geo import MapProjection
 from companion.mavlink.link import (
     COMPANION_STREAMS,
     CompanionLink,
+    StreamRequest,
+    StreamRequests,
     StreamStatus,
     companion_connection,
 )
@@ -47,6 +50,7 @@ from companion.mavlink.profile import (
     attitude_target_message,
     position_target_message,
 )
+from companion.params import ConfigError
 from companion.trajectory import Hover
 from companion.types import AttitudeSample, ImuSample, PositionSample, StateEstimate
 from mavlink_bridge.connection import MavConnection, encode
@@ -71,7 +75,8 @@ class Rig:
     """Plant process + CompanionLink over in-memory links, one shared lockstep clock. The plant
     can be paused (``plant_running = False``) while the companion's clock goes on."""
 
-    def __init__(self, *, loss: float = 0.0, seed: int = 0, gcs: bool = False) -> None:
+    def __init__(self, *, loss: float = 0.0, seed: int = 0, gcs: bool = False,
+                 stop_unread: frozenset[int] | None = None) -> None:
         self.k = 0
         self.dt = 0.004
         clock = self.now
@@ -89,7 +94,8 @@ class Rig:
         assert math.isclose(self.proc.scenario.control_dt_s, self.dt)
         self.logs: list[str] = []
         self.sent: list[bytes] = []
-        self.link = CompanionLink(companion_connection(b, clock=clock), log=self.logs.append)
+        self.link = CompanionLink(companion_connection(b, clock=clock), log=self.logs.append,
+                                  stop_unread=stop_unread)
         send = self.link.conn.send
 
         def _send(msg, **kw):  # record the companion's frames
@@ -263,6 +269,55 @@ def test_heartbeat_loss_detected_when_the_plant_stops_and_streams_rerequested(ri
     assert any("regained" in s for s in rig.logs)
     assert rig.link.stats.commands_out == sent_before + len(COMPANION_STREAMS)
     assert rig.link.streams.all_accepted
+
+
+def test_unread_streams_are_stopped_on_the_companions_own_link_only() -> None:
+    keep = frozenset({M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE})
+    rig = Rig(gcs=True, stop_unread=keep)
+    try:
+        onboard = next(ln for ln in rig.proc.server.links if ln.name == "onboard")
+        before = set(onboard.streams.defaults())
+        progress = []
+        for _ in range(25):
+            progress.append((rig.tick().streams_ready, rig.link.streams.done))
+        # the streams asked for come first: ready before the stops are all answered
+        assert (True, False) in progress and progress[-1] == (True, True)
+        ups = rig.run(2.9)  # every onboard stream (0.5 Hz at the slowest) has been heard
+        assert rig.link.streams.done and rig.link.streams.all_accepted
+        reads = {M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_HIGHRES_IMU,
+                 M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_HEARTBEAT} | keep
+        stopped = {i for i in before - reads if onboard.streams.interval_us(i) == -1}
+        # all but ATTITUDE_TARGET (sent in attitude offboard only, so never heard here)
+        assert stopped == before - reads - {M.MAVLINK_MSG_ID_ATTITUDE_TARGET}
+        assert M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT in stopped and len(stopped) >= 10
+        assert rig.link.stats.streams_stopped == len(stopped)
+        assert sum("not read here" in s for s in rig.logs) == len(stopped)
+        # from now on only what is read arrives, and the samples flow as before
+        rig.gcs.poll()
+        ups = rig.run(2.0)
+        ids = {m.get_msgId() for u in ups for m in u.messages}
+        assert not ids & stopped, ids & stopped
+        assert len(samples_of(ups, AttitudeSample)) >= 495
+        assert M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE in ids
+        # the ground station's link keeps its streams
+        gcs_ids = {rm.msg.get_msgId() for rm in rig.gcs.poll()}
+        assert M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT in gcs_ids
+    finally:
+        rig.close()
+
+
+def test_stream_request_off_and_its_bounds() -> None:
+    off = StreamRequest.off(M.MAVLINK_MSG_ID_VFR_HUD)
+    assert off.stops and off.interval_us == -1.0
+    assert off.command().params[:2] == (float(M.MAVLINK_MSG_ID_VFR_HUD), -1.0)
+    assert StreamRequest(M.MAVLINK_MSG_ID_ATTITUDE, 250.0).interval_us == 4000
+    for bad in (-0.5, -2.0, 1000.5, math.nan):
+        with pytest.raises(ConfigError, match="StreamRequest"):
+            StreamRequest(M.MAVLINK_MSG_ID_ATTITUDE, bad)
+    reqs = StreamRequests.start(COMPANION_STREAMS[:1]).with_request(off)
+    assert not reqs.ready and reqs.requests[-1] is off
+    reqs = replace(reqs, status=(StreamStatus.ACCEPTED, StreamStatus.SENT))
+    assert reqs.ready and not reqs.done
 
 
 class FakeAutopilot:

@@ -10,6 +10,11 @@ in flight, simulation time in lockstep): the link never reads a clock. It
   (:data:`COMPANION_STREAMS`: ATTITUDE 250 Hz, HIGHRES_IMU 250 Hz, LOCAL_POSITION_NED 50 Hz,
   HEARTBEAT at its default), one command at a time, each retried every ``retry_s`` until
   ACKed, at most ``max_attempts`` times; again after a heartbeat loss (a reboot forgets them);
+* with ``stop_unread`` (a link of its own, as PX4's TELEM2 in onboard mode), stops each
+  autopilot stream it does not read (SET_MESSAGE_INTERVAL interval −1, queued after the
+  requests above, once per id): the onboard set's ATTITUDE_QUATERNION, GLOBAL_POSITION_INT,
+  SERVO_OUTPUT_RAW… are most of the frames it would otherwise decode. Not on a link shared
+  with a ground station, which would lose them;
 * reads parameters by name (PARAM_REQUEST_READ, retried) for the profile (MPC_THR_HOVER);
 * decodes ATTITUDE → :class:`~companion.types.AttitudeSample`, LOCAL_POSITION_NED →
   :class:`~companion.types.PositionSample`, HIGHRES_IMU → :class:`~companion.types.ImuSample`,
@@ -38,7 +43,7 @@ import enum
 import math
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -75,6 +80,9 @@ _ID_HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
 _ID_COMMAND_ACK = M.MAVLINK_MSG_ID_COMMAND_ACK
 _ID_STATUSTEXT = M.MAVLINK_MSG_ID_STATUSTEXT
 _ID_PARAM_VALUE = M.MAVLINK_MSG_ID_PARAM_VALUE
+# what CompanionLink itself reads from the autopilot (never stopped with stop_unread)
+_LINK_READS = frozenset((_ID_ATTITUDE, _ID_LOCAL_POSITION_NED, _ID_HIGHRES_IMU, _ID_HEARTBEAT,
+                         _ID_COMMAND_ACK, _ID_STATUSTEXT, _ID_PARAM_VALUE))
 _IMU_FIELDS = 0b111111  # HIGHRES_IMU.fields_updated: x/y/z acc and gyro
 _REBOOT_JUMP_S = 1.0  # a sample this much older than the last one: the autopilot restarted
 
@@ -177,25 +185,40 @@ _KIND = {AttitudeSample: "attitude", PositionSample: "position", ImuSample: "imu
 
 @dataclass(frozen=True, slots=True)
 class StreamRequest:
-    """One stream the companion needs: MAVLink message id and rate (Hz; 0 = the autopilot's
-    default rate, SET_MESSAGE_INTERVAL interval 0)."""
+    """One stream the companion asks for: MAVLink message id and rate (Hz; 0 = the
+    autopilot's default rate, SET_MESSAGE_INTERVAL interval 0; :data:`STREAM_OFF` = stop it,
+    interval −1)."""
 
     msg_id: int
     rate_hz: float
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and 0.0 <= self.rate_hz <= 1000.0):
+        if not (math.isfinite(self.rate_hz)
+                and (0.0 <= self.rate_hz <= 1000.0 or self.rate_hz == STREAM_OFF)):
             raise ConfigError(f"StreamRequest({self.msg_id}): rate {self.rate_hz!r} Hz not in "
-                              "[0, 1000] (0 = default)")
+                              "[0, 1000] (0 = default) nor -1 (off)")
+
+    @classmethod
+    def off(cls, msg_id: int) -> StreamRequest:
+        """Stop the stream of ``msg_id`` (SET_MESSAGE_INTERVAL interval −1)."""
+        return cls(int(msg_id), STREAM_OFF)
+
+    @property
+    def stops(self) -> bool:
+        return self.rate_hz == STREAM_OFF
 
     @property
     def interval_us(self) -> float:
+        if self.rate_hz == STREAM_OFF:
+            return -1.0
         return 0.0 if self.rate_hz == 0.0 else round(1e6 / self.rate_hz)
 
     def command(self) -> Command:
         return command(M.MAV_CMD_SET_MESSAGE_INTERVAL, float(self.msg_id), self.interval_us,
                        name=f"interval {self.msg_id}")
 
+
+STREAM_OFF = -1.0  # StreamRequest.rate_hz: stop the stream
 
 COMPANION_STREAMS: tuple[StreamRequest, ...] = (
     StreamRequest(_ID_ATTITUDE, 250.0),
@@ -233,8 +256,20 @@ class StreamRequests:
         return all(s not in (StreamStatus.PENDING, StreamStatus.SENT) for s in self.status)
 
     @property
+    def ready(self) -> bool:
+        """Every stream asked for (not the stops) is accepted or given up: a stop still
+        outstanding does not hold the flight back."""
+        return all(s not in (StreamStatus.PENDING, StreamStatus.SENT)
+                   for r, s in zip(self.requests, self.status, strict=True) if not r.stops)
+
+    @property
     def all_accepted(self) -> bool:
         return all(s is StreamStatus.ACCEPTED for s in self.status)
+
+    def with_request(self, request: StreamRequest) -> StreamRequests:
+        """One more request, sent after those before it."""
+        return replace(self, requests=self.requests + (request,),
+                       status=self.status + (StreamStatus.PENDING,))
 
     def step(self, acks: Sequence[CommandAck], now_s: float, *, retry_s: float,
              max_attempts: int) -> tuple[StreamRequests, tuple[tuple[Command, int], ...]]:
@@ -390,11 +425,14 @@ class LinkStats:
     commands_out: int = 0
     setpoints_out: int = 0
     status_texts: int = 0
+    streams_stopped: int = 0  # SET_MESSAGE_INTERVAL −1 asked for (stop_unread)
 
 
 class CompanionLink:
     """The companion's side of one autopilot link (module docstring). Not thread-safe: one loop
-    owns it. ``log`` receives STATUSTEXTs and link events as one-line strings."""
+    owns it. ``log`` receives STATUSTEXTs and link events as one-line strings.
+    ``stop_unread``: the message ids the layers above read from the autopilot (besides the
+    link's own); every other id it sends gets its stream stopped. None: nothing stopped."""
 
     def __init__(self, conn: MavConnection, *, target_system: int = 1,
                  target_component: int = 1,
@@ -402,6 +440,7 @@ class CompanionLink:
                  heartbeat_timeout_s: float = 3.0, heartbeat_period_s: float = 1.0,
                  sample_timeout_s: float = 0.5, retry_s: float = 0.5, max_attempts: int = 5,
                  limits: SampleLimits = SampleLimits(), system_status: int = M.MAV_STATE_ACTIVE,
+                 stop_unread: Iterable[int] | None = None,
                  log: Callable[[str], None] | None = None) -> None:
         for name, v in (("heartbeat_timeout_s", heartbeat_timeout_s),
                         ("heartbeat_period_s", heartbeat_period_s),
@@ -423,6 +462,11 @@ class CompanionLink:
         self._log = log or (lambda s: None)
         self._stream_list = tuple(streams)
         self._streams = StreamRequests.start(self._stream_list)
+        # stop_unread: the ids the layers above read from the autopilot; any other message
+        # id from it gets its stream stopped, once per heartbeat session (None: keep all)
+        self._reads: frozenset[int] | None = None if stop_unread is None else \
+            frozenset(stop_unread) | _LINK_READS | {r.msg_id for r in self._stream_list}
+        self._stopped: set[int] = set()
         self._params: ParamFetch | None = None
         self._autopilot: AutopilotStatus | None = None
         self._fresh = False
@@ -561,6 +605,7 @@ class CompanionLink:
         texts: list[StatusText] = []
         pvals: list[ParamValue] = []
         others: list[Any] = []
+        unread: list[Any] = []  # from the autopilot, for no one here (stop_unread)
         tgt_sys, tgt_comp = self.target
         me = (self.conn.system_id, self.conn.component_id)
         for rm in self.conn.poll(0.0) if received is None else received:
@@ -613,17 +658,23 @@ class CompanionLink:
                 pvals.append(ParamValue(param_name(msg.param_id), value, msg.param_type))
             else:
                 others.append(msg)
+                if from_target and self._reads is not None and mid not in self._reads:
+                    unread.append(msg)
         fresh = self.heartbeat_fresh(now_s)
         if fresh and not self._fresh:
             self._log(f"autopilot {tgt_sys}/{tgt_comp} heartbeat "
                       + ("regained" if self.stats.heartbeat_losses else "heard"))
             self._streams = StreamRequests.start(self._stream_list)  # (re)request after loss
+            self._stopped.clear()
         elif self._fresh and not fresh:
             self.stats.heartbeat_losses += 1
             self._log(f"autopilot {tgt_sys}/{tgt_comp} heartbeat lost "
                       f"(none for {self.heartbeat_timeout_s:g} s)")
         self._fresh = fresh
         if fresh:
+            for msg in unread:  # (after a (re)start of the requests, which forgets them)
+                if msg.get_msgId() not in self._stopped:
+                    self._stop_stream(msg.get_msgId(), msg.get_type())
             if acks or not self._streams.done:  # (a finished exchange has nothing to do)
                 self._streams, cmds = self._streams.step(acks, now_s, retry_s=self.retry_s,
                                                          max_attempts=self.max_attempts)
@@ -639,8 +690,15 @@ class CompanionLink:
             nxt = self._next_hb_s + self.heartbeat_period_s
             self._next_hb_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
         return LinkUpdate(now_s, tuple(samples), tuple(acks), fresh, self._autopilot,
-                          self.samples_fresh(now_s), self._streams.done, tuple(texts),
+                          self.samples_fresh(now_s), self._streams.ready, tuple(texts),
                           tuple(pvals), tuple(others))
+
+    def _stop_stream(self, msg_id: int, name: str) -> None:
+        """Ask the autopilot to stop sending ``msg_id`` (queued after the other requests)."""
+        self._stopped.add(msg_id)
+        self._streams = self._streams.with_request(StreamRequest.off(msg_id))
+        self.stats.streams_stopped += 1
+        self._log(f"stopping the autopilot's {name} stream (not read here)")
 
     def _take_sample(self, msg: Any, now_s: float, out: list[Measurement]) -> None:
         sample, why = decode_sample(msg, self.limits)

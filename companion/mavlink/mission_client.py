@@ -59,6 +59,7 @@ _RELATIVE_FRAMES = frozenset({FRAME_GLOBAL_RELATIVE_ALT, FRAME_GLOBAL_RELATIVE_A
 _ID_COUNT = M.MAVLINK_MSG_ID_MISSION_COUNT
 _ID_ITEM_INT = M.MAVLINK_MSG_ID_MISSION_ITEM_INT
 _ID_ACK = M.MAVLINK_MSG_ID_MISSION_ACK
+READS = frozenset((_ID_COUNT, _ID_ITEM_INT, _ID_ACK))  # the ids a download reads
 
 
 # ------------------------------------------------------------------------------------------
