@@ -150,7 +150,8 @@ def main() -> None:
         [*me, "companion", str(tmp / "companion.pkl"), "--connect",
          f"udpin://127.0.0.1:{p_comp}", "--mode", "motors", "--controller", "ndob",
          "--trajectory", scenario, "--start-at", "25", "--duration", "20",
-         "--log", str(tmp / "companion.csv"), "--gains", scenario, "--lockstep"],
+         "--log", str(tmp / "companion.csv"), "--gains", scenario, "--lockstep",
+         "--stop-unread-streams"],  # as sitl-flight --companion-link direct
         stderr=open(tmp / "companion.log", "w"))  # noqa: SIM115 - closed with the process
     try:
         time.sleep(1.5)  # listening before the plant sends

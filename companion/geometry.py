@@ -89,10 +89,16 @@ def euler_to_quat(euler_rad: np.ndarray) -> np.ndarray:
 def quat_to_euler(q_wxyz: np.ndarray) -> np.ndarray:
     """Z-Y-X ``[roll, pitch, yaw]`` (rad) from a unit quaternion ``[w, x, y, z]``."""
     w, x, y, z = (float(c) for c in q_wxyz)
+    return np.array(quat_to_euler_floats(w, x, y, z))
+
+
+def quat_to_euler_floats(w: float, x: float, y: float,
+                         z: float) -> tuple[float, float, float]:
+    """:func:`quat_to_euler` on the four floats, as floats (for hot paths: no arrays)."""
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
+    return roll, pitch, yaw
 
 
 def euler_rate_matrix(euler_rad: np.ndarray) -> np.ndarray:

@@ -260,6 +260,7 @@ class Companion:
             self.health.init() if self.health is not None else None
         self._timesync_answers: list[int] = []
         self._log_row: tuple | None = None  # the last step's flight-log row, not written yet
+        self._ap_seen: tuple = (None, None, None, None)  # _control's decoded heartbeat
 
     def _clock(self) -> float:
         return self._tick_s if self._lockstep else time.monotonic()
@@ -330,13 +331,17 @@ class Companion:
             self._build_machine(self.estimate)
         assert self.machine is not None and self.state is not None
         ap = u.autopilot
+        seen = self._ap_seen  # (status, profile, mode, error): a new status once a second
+        if seen[0] is not ap or seen[1] is not self.profile:
+            prof = self.profile
+            seen = self._ap_seen = (
+                ap, prof, prof.decode_mode(ap.base_mode, ap.custom_mode) if ap else None,
+                prof.check_autopilot(ap.autopilot) if ap else None)
         inp = OffboardInputs(
-            heartbeat_fresh=u.heartbeat_fresh, armed=ap.armed if ap else False,
-            mode=self.profile.decode_mode(ap.base_mode, ap.custom_mode) if ap else None,
+            heartbeat_fresh=u.heartbeat_fresh, armed=ap.armed if ap else False, mode=seen[2],
             estimate=self.estimate, samples_fresh=u.samples_fresh,
             link_ready=u.streams_ready and self.profile.ready, acks=u.acks,
-            stop_requested=self.stop_requested,
-            autopilot_error=self.profile.check_autopilot(ap.autopilot) if ap else None,
+            stop_requested=self.stop_requested, autopilot_error=seen[3],
             link_degraded=degraded, fault=self.fault_reason)
         self.state, actions = self.machine.step(self.state, inp, now_s)
         self._out = None
@@ -376,7 +381,9 @@ class Companion:
     def _link_health(self, u: LinkUpdate, now_s: float) -> str | None:
         """Step the link monitor (TIMESYNC request out when due); the reason the link is
         degraded, or None."""
-        if self.health is None or self.health_state is None or self.finished:
+        st = self.state  # (self.finished, inlined: this runs every step)
+        if self.health is None or self.health_state is None or (
+                st.phase.terminal if st is not None else self.fatal is not None):
             return None  # (done or aborted: nothing more is sent but the heartbeat)
         times = tuple(s.time_s for s in u.samples if isinstance(s, AttitudeSample))
         self.health_state, out = self.health.step(

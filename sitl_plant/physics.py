@@ -748,11 +748,44 @@ class Plant:
                 u: tuple[float, float, float, float], c: tuple[float, ...], thrust_n: float,
                 torque: tuple[float, float, float], on_ground: bool) -> PlantOutput:
         """Free-flight :class:`PlantOutput` at ``(v, q, ω)`` (q unit) with stage input ``u``."""
-        windx, windy, windz, fbx, fby, fbz, anx, any_, anz = c
+        anx, any_, anz = c[6:9]
         thr, alx, aly, alz = u
+        gx_, gy_, gz_ = self._gyro
+        (r00, r01, r02, r10, r11, r12, r20, r21, r22, sx, sy, sz, dx, dy, dz, sfx, sfy,
+         sfz) = self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, thr)
+        ax = r00 * sx + r01 * sy + r02 * sz + anx
+        ay = r10 * sx + r11 * sy + r12 * sz + any_
+        az = r20 * sx + r21 * sy + r22 * sz + anz
+        m = self._m
+        return PlantOutput(
+            specific_force_frd_m_s2=np.array((sfx, sfy, sfz)),
+            accel_ned_m_s2=np.array((ax, ay, az)),
+            ang_accel_frd_rad_s2=np.array((alx - gx_ * wy * wz, aly - gy_ * wz * wx,
+                                           alz - gz_ * wx * wy)),
+            thrust_n=thrust_n,
+            torque_frd_nm=np.array(torque),
+            drag_frd_n=np.array((-m * dx, -m * dy, -m * dz)),
+            on_ground=on_ground,
+        )
+
+    def specific_force_of(self, pending: tuple) -> tuple[float, float, float]:
+        """``output_of(pending).specific_force_frd_m_s2`` (m/s², FRD) as floats, without
+        building the rest of the output (the IMU's input at each sample)."""
+        if pending[0]:
+            sf = self._finish_output(*pending[1]).specific_force_frd_m_s2.tolist()
+            return sf[0], sf[1], sf[2]
+        vx, vy, vz, qw, qx, qy, qz, _, _, _, u, c = pending[1][:12]
+        return self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, u[0])[15:18]
+
+    def _free_forces(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
+                     qz: float, c: tuple[float, ...], thr: float) -> tuple[float, ...]:
+        """The body-to-NED rotation (9, row-major), the body force per mass without gravity
+        and NED terms ``s`` (FRD), the drag per mass ``d`` (FRD) and the specific force (FRD)
+        of the free-flight output at ``(v, q)`` (q unit) with thrust per mass ``thr``: 18
+        floats, one arithmetic for :meth:`_output` and :meth:`specific_force_of`."""
+        windx, windy, windz, fbx, fby, fbz, anx, any_, anz = c
         clx, cly, clz = self._clin
         cqx, cqy, cqz = self._cquad
-        gx_, gy_, gz_ = self._gyro
         xx, yy, zz = qx * qx, qy * qy, qz * qz
         xy, xz, yz = qx * qy, qx * qz, qy * qz
         sw_x, sw_y, sw_z = qw * qx, qw * qy, qw * qz
@@ -767,26 +800,12 @@ class Plant:
         dy = (cly + cqy * abs(by)) * by
         dz = (clz + cqz * abs(bz)) * bz
         sx, sy, sz = fbx - dx, fby - dy, fbz - thr - dz
-        ax = r00 * sx + r01 * sy + r02 * sz + anx
-        ay = r10 * sx + r11 * sy + r12 * sz + any_
-        az = r20 * sx + r21 * sy + r22 * sz + anz
         # Specific force = body forces + the non-gravitational part of the NED terms, in FRD.
         nz = anz - GRAVITY_M_S2
-        m = self._m
-        return PlantOutput(
-            specific_force_frd_m_s2=np.array((
+        return (r00, r01, r02, r10, r11, r12, r20, r21, r22, sx, sy, sz, dx, dy, dz,
                 sx + r00 * anx + r10 * any_ + r20 * nz,
                 sy + r01 * anx + r11 * any_ + r21 * nz,
-                sz + r02 * anx + r12 * any_ + r22 * nz,
-            )),
-            accel_ned_m_s2=np.array((ax, ay, az)),
-            ang_accel_frd_rad_s2=np.array((alx - gx_ * wy * wz, aly - gy_ * wz * wx,
-                                           alz - gz_ * wx * wy)),
-            thrust_n=thrust_n,
-            torque_frd_nm=np.array(torque),
-            drag_frd_n=np.array((-m * dx, -m * dy, -m * dz)),
-            on_ground=on_ground,
-        )
+                sz + r02 * anx + r12 * any_ + r22 * nz)
 
 
 def _level(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float]:

@@ -36,13 +36,13 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from companion.geometry import quat_to_euler
+from companion.geometry import quat_to_euler_floats
 from companion.params import ConfigError, ParamGroup, param
 from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample
 from sitl_plant.physics import PlantOutput, RigidBodyState
@@ -296,15 +296,41 @@ class SensorSuite:
         """
         if t_s < self._next_event:
             return []
+
+        def kinematics() -> list[float]:
+            st = state() if callable(state) else state
+            return [*st.pos_ned_m.tolist(), *st.vel_ned_m_s.tolist(), *st.q_wxyz.tolist(),
+                    *st.omega_frd_rad_s.tolist()]
+
+        def specific_force() -> tuple[float, float, float]:
+            o = out() if callable(out) else out
+            f = o.specific_force_frd_m_s2.tolist()
+            return f[0], f[1], f[2]
+
+        return self.poll_flat(t_s, kinematics, specific_force)
+
+    def poll_flat(self, t_s: float, kinematics: Callable[[], Sequence[float]],
+                  specific_force: Callable[[], Sequence[float]]) -> list[Measurement]:
+        """:meth:`poll` on the truth as floats (the simulation's hot path: no state or output
+        objects built): ``kinematics()`` returns position (m), velocity (m/s) NED, q_wxyz and
+        ω_FRD (rad/s), 13 floats; ``specific_force()`` the 3 floats (m/s², FRD). Each is
+        called at most once, and only if a sample that needs it is taken."""
+        if t_s < self._next_event:
+            return []
         if not self._started:
             self._start(t_s)
         t_due = t_s + _TIME_EPS_S
         q = self._queue
         nxt = self._next_sample
+        truth: list = [None, None]  # kinematics, specific force: fetched once, if needed
         for i in range(3):
             while nxt[i] <= t_due:
                 t_k = nxt[i]
-                meas = self._take(i, t_k, state, out)
+                if truth[0] is None:
+                    truth[0] = kinematics()
+                if i == 0 and truth[1] is None:
+                    truth[1] = specific_force()
+                meas = self._take(i, t_k, truth[0], truth[1])
                 heapq.heappush(q, (t_k + self._latency[i], self._seq, meas))
                 self._seq += 1
                 self._k[i] += 1
@@ -326,27 +352,26 @@ class SensorSuite:
             self._next_sample[i] = self._k[i] / rate
         self._started = True
 
-    def _take(self, i: int, t_k: float, state: RigidBodyState | Callable[[], RigidBodyState],
-              out: PlantOutput | Callable[[], PlantOutput]) -> Measurement:
-        if callable(state):
-            state = state()
+    def _take(self, i: int, t_k: float, y: Sequence[float],
+              sf: Sequence[float] | None) -> Measurement:
+        """Sensor ``i``'s sample at ``t_k`` of the truth ``y`` (p, v, q, ω: 13 floats) and
+        ``sf`` (the specific force; the IMU only). Scalar adds: the same IEEE sums as numpy's
+        array ones, without the per-call cost."""
         if i == 0:
-            n = self._imu.next()
-            if callable(out):
-                out = out()
-            return ImuSample(time_s=t_k, accel_frd_m_s2=out.specific_force_frd_m_s2 + n[0:3],
-                             gyro_frd_rad_s=state.omega_frd_rad_s + n[3:6])
+            assert sf is not None
+            n0, n1, n2, n3, n4, n5 = self._imu.next().tolist()
+            return ImuSample(time_s=t_k,
+                             accel_frd_m_s2=np.array((sf[0] + n0, sf[1] + n1, sf[2] + n2)),
+                             gyro_frd_rad_s=np.array((y[10] + n3, y[11] + n4, y[12] + n5)))
         if i == 1:
             n0, n1, n2, n3, n4, n5 = self._att.next().tolist()
-            roll, pitch, yaw = quat_to_euler(state.q_wxyz).tolist()
-            wx, wy, wz = state.omega_frd_rad_s.tolist()
-            # Scalar adds: the same IEEE sums as the numpy ones, without the per-call cost.
+            roll, pitch, yaw = quat_to_euler_floats(y[6], y[7], y[8], y[9])
             return AttitudeSample(
                 time_s=t_k, euler_rad=np.array((_wrap(roll + n0), pitch + n1, _wrap(yaw + n2))),
-                omega_frd_rad_s=np.array((wx + n3, wy + n4, wz + n5)))
-        n = self._pos.next()
-        return PositionSample(time_s=t_k, pos_ned_m=state.pos_ned_m + n[0:3],
-                              vel_ned_m_s=state.vel_ned_m_s + n[3:6])
+                omega_frd_rad_s=np.array((y[10] + n3, y[11] + n4, y[12] + n5)))
+        n0, n1, n2, n3, n4, n5 = self._pos.next().tolist()
+        return PositionSample(time_s=t_k, pos_ned_m=np.array((y[0] + n0, y[1] + n1, y[2] + n2)),
+                              vel_ned_m_s=np.array((y[3] + n3, y[4] + n4, y[5] + n5)))
 
 
 def config_to_dict(config: SensorConfig) -> dict[str, Any]:

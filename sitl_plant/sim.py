@@ -80,9 +80,6 @@ class Simulation:
         self._y, self._w = self.plant.flatten(self._state)
         self._output: PlantOutput | None = None
         self._pending: tuple | None = None
-        # Bound once: handed to the sensors every step.
-        self._get_state = self._state_now
-        self._get_output = self._output_now
         # External inputs of the last step as ExternalInputs.values(); `ext` builds the object.
         self._ext_values = ZERO_EXTERNAL_VALUES
         self._ext: ExternalInputs | None = ExternalInputs.zero()
@@ -111,8 +108,12 @@ class Simulation:
             self._state = self.plant.unflatten(self._y, self._w)
         return self._state
 
-    def _state_now(self) -> RigidBodyState:
-        return self.state
+    def _kinematics(self) -> list[float]:
+        return self._y  # (p, v, q, ω: the flat state's first 13 floats, never modified)
+
+    def _sf(self) -> tuple[float, float, float]:
+        assert self._pending is not None
+        return self.plant.specific_force_of(self._pending)
 
     @property
     def ext(self) -> ExternalInputs:
@@ -127,11 +128,6 @@ class Simulation:
         if self._output is None and self._pending is not None:
             self._output = self.plant.output_of(self._pending)
         return self._output
-
-    def _output_now(self) -> PlantOutput:
-        out = self.output
-        assert out is not None
-        return out
 
     def step(self, cmd: ActuatorCommand) -> list[Measurement]:
         """Advance one physics step under ``cmd``; returns the sensor samples released by its
@@ -157,7 +153,7 @@ class Simulation:
         self._state = self._output = self._ext = None
         self._ext_values = values
         self.step_index += 1
-        return self.sensors.poll((i + 1) * self.dt_s, self._get_state, self._get_output)
+        return self.sensors.poll_flat((i + 1) * self.dt_s, self._kinematics, self._sf)
 
     def advance(self, cmd: ActuatorCommand, n_steps: int) -> list[Measurement]:
         """``n_steps`` physics steps under the held ``cmd``; the samples released meanwhile.

@@ -320,6 +320,22 @@ def test_stream_request_off_and_its_bounds() -> None:
     assert reqs.ready and not reqs.done
 
 
+def test_the_machines_per_step_state_copy_is_dataclasses_replace() -> None:
+    from dataclasses import fields
+
+    from companion.mavlink.offboard import OffboardState, _with_last_step
+
+    # every field set to something other than its default, so that a field the copy
+    # forgets (or takes in the wrong order) shows
+    values = dict(phase=Phase.FLY, since_s=1.0, started_s=2.0, last_step_s=3.0,
+                  stream_since_s=4.0, pending="p", accepted_s=5.0, in_offboard=True,
+                  armed_seen=True, hold="h", plan="plan", settled_since_s=6.0, fly_t0_s=7.0,
+                  reason="r", handback_mode=Mode.LAND, degraded_s=8.0)
+    assert [f.name for f in fields(OffboardState)] == list(values)
+    st = OffboardState(**values)
+    assert _with_last_step(st, 9.5) == replace(st, last_step_s=9.5)
+
+
 class FakeAutopilot:
     """The far end of a memory link speaking as system 1 component 1 (for link unit tests)."""
 

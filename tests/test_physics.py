@@ -676,6 +676,7 @@ def test_step_matches_a_straightforward_numpy_reference(actuators):
 
 def test_flat_step_and_deferred_output_equal_step_bit_for_bit():
     rng = np.random.default_rng(7)
+    on_ground = 0
     for case in range(60):
         s, cmd, ext = _random_case(rng)
         ground = float(s.pos_ned_m[2] + rng.uniform(-0.05, 0.2)) if case % 2 else None
@@ -688,6 +689,10 @@ def test_flat_step_and_deferred_output_equal_step_bit_for_bit():
         out2 = plant.output_of(pending)
         for f in dataclasses.fields(PlantOutput):
             assert np.array_equal(getattr(out2, f.name), getattr(out, f.name)), f.name
+        # the IMU's shortcut: the same floats, on the ground and in free flight
+        assert plant.specific_force_of(pending) == tuple(out.specific_force_frd_m_s2.tolist())
+        on_ground += out.on_ground
+    assert 5 <= on_ground <= 55  # both kinds of output were compared
     assert ExternalInputs.from_values(ext.values()).values() == ext.values()
     with pytest.raises(ValueError, match="non-finite"):
         plant.check_external((0.0,) * 17 + (math.nan,))

@@ -156,6 +156,19 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
             return None, SampleReject.ABSURD
         return AttitudeSample(msg.time_boot_ms / 1e3, np.array((r, p, y)),
                               np.array((wr, wp, wy))), None
+    if mid == _ID_HIGHRES_IMU:  # 250 Hz too: written out as ATTITUDE
+        if msg.fields_updated & _IMU_FIELDS != _IMU_FIELDS:
+            return None, SampleReject.INCOMPLETE
+        ax, ay, az = msg.xacc, msg.yacc, msg.zacc
+        gx, gy, gz = msg.xgyro, msg.ygyro, msg.zgyro
+        if not math.isfinite(ax + ay + az + gx + gy + gz):  # float32 fields, as above
+            return None, SampleReject.NON_FINITE
+        lim_a, lim_w = limits.max_accel_m_s2, limits.max_rate_rad_s
+        if not (-lim_a <= ax <= lim_a and -lim_a <= ay <= lim_a and -lim_a <= az <= lim_a
+                and -lim_w <= gx <= lim_w and -lim_w <= gy <= lim_w and -lim_w <= gz <= lim_w):
+            return None, SampleReject.ABSURD
+        return ImuSample(msg.time_usec / 1e6, np.array((ax, ay, az)),
+                         np.array((gx, gy, gz))), None
     if mid == _ID_LOCAL_POSITION_NED:
         p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
         if not _finite(*p, *v):
@@ -163,15 +176,6 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
         if not (_within(limits.max_pos_m, *p) and _within(limits.max_vel_m_s, *v)):
             return None, SampleReject.ABSURD
         return PositionSample(msg.time_boot_ms / 1e3, np.array(p), np.array(v)), None
-    if mid == _ID_HIGHRES_IMU:
-        if msg.fields_updated & _IMU_FIELDS != _IMU_FIELDS:
-            return None, SampleReject.INCOMPLETE
-        a, g = (msg.xacc, msg.yacc, msg.zacc), (msg.xgyro, msg.ygyro, msg.zgyro)
-        if not _finite(*a, *g):
-            return None, SampleReject.NON_FINITE
-        if not (_within(limits.max_accel_m_s2, *a) and _within(limits.max_rate_rad_s, *g)):
-            return None, SampleReject.ABSURD
-        return ImuSample(msg.time_usec / 1e6, np.array(a), np.array(g)), None
     return None, None
 
 
@@ -253,14 +257,16 @@ class StreamRequests:
     @property
     def done(self) -> bool:
         """No request left to send or answer (accepted or given up)."""
-        return all(s not in (StreamStatus.PENDING, StreamStatus.SENT) for s in self.status)
+        status = self.status  # (runs every step: `in` on the tuple, no generator)
+        return StreamStatus.PENDING not in status and StreamStatus.SENT not in status
 
     @property
     def ready(self) -> bool:
         """Every stream asked for (not the stops) is accepted or given up: a stop still
         outstanding does not hold the flight back."""
-        return all(s not in (StreamStatus.PENDING, StreamStatus.SENT)
-                   for r, s in zip(self.requests, self.status, strict=True) if not r.stops)
+        return self.done or all(s not in (StreamStatus.PENDING, StreamStatus.SENT)
+                                for r, s in zip(self.requests, self.status, strict=True)
+                                if not r.stops)
 
     @property
     def all_accepted(self) -> bool:
@@ -516,8 +522,9 @@ class CompanionLink:
     def samples_fresh(self, now_s: float) -> bool:
         """Attitude and position samples both arrived within ``sample_timeout_s``."""
         arr = self._last_arrival
-        return all(k in arr and now_s - arr[k] <= self.sample_timeout_s
-                   for k in ("attitude", "position"))
+        att, pos = arr.get("attitude"), arr.get("position")
+        return (att is not None and pos is not None and now_s - att <= self.sample_timeout_s
+                and now_s - pos <= self.sample_timeout_s)
 
     def time_boot_ms(self, now_s: float) -> int:
         """The companion's own boot time in ms (for time_boot_ms fields of what it sends)."""
@@ -708,11 +715,12 @@ class CompanionLink:
             self.stats.rejected[f"{kind}: {why.value if why else '?'}"] += 1
             return
         kind = _KIND[type(sample)]
+        t = sample.time_s
         last = self._last_time.get(kind)
-        if not self._is_new(kind, sample.time_s):
+        if not (last is None or t > last or t < last - _REBOOT_JUMP_S):  # (_is_new, inlined)
             self.stats.rejected[f"{kind}: {SampleReject.STALE.value}"] += 1
             return
-        if last is not None and sample.time_s <= last:
+        if last is not None and t <= last:
             self.stats.clock_resets += 1
             self._log(f"{kind} clock went back {last - sample.time_s:.3f} s: "
                       "autopilot restarted?")

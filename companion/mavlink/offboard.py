@@ -326,6 +326,16 @@ class OffboardState:
     degraded_s: float = NAN  # when the link was declared degraded (NaN: never)
 
 
+def _with_last_step(st: OffboardState, now_s: float) -> OffboardState:
+    """``replace(st, last_step_s=now_s)``, built directly: it runs every step, and
+    ``dataclasses.replace`` costs ~4 µs more (tests/test_companion_mavlink.py checks that
+    both give the same state)."""
+    return OffboardState(st.phase, st.since_s, st.started_s, now_s, st.stream_since_s,
+                         st.pending, st.accepted_s, st.in_offboard, st.armed_seen, st.hold,
+                         st.plan, st.settled_since_s, st.fly_t0_s, st.reason, st.handback_mode,
+                         st.degraded_s)
+
+
 class OffboardMachine:
     """The offboard state machine (module docstring): immutable configuration, pure methods."""
 
@@ -408,7 +418,7 @@ class OffboardMachine:
         if st.started_s != st.started_s:
             st = replace(st, started_s=now_s, since_s=now_s)
         gap = now_s - st.last_step_s if st.last_step_s == st.last_step_s else 0.0
-        st = replace(st, last_step_s=now_s)
+        st = _with_last_step(st, now_s)
         if gap > self.max_gap_s:
             st = replace(st, stream_since_s=now_s)  # the setpoint stream was interrupted
         ph = st.phase
