@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from companion.frozen import builder
 from companion.params import ConfigError, ParamGroup, param
 
 NAN = float("nan")
@@ -148,6 +149,10 @@ class LinkHealthOutput:
     became_healthy: bool = False
 
 
+_QUIET = LinkHealthOutput()  # nothing to send, nothing changed
+_build_state = builder(LinkHealthState)  # the per-step state, without the frozen __init__
+
+
 class LinkHealthMonitor:
     """The link health monitor (module docstring): immutable parameters, pure methods."""
 
@@ -233,12 +238,14 @@ class LinkHealthMonitor:
             why.append(f"no samples {now_s - last_arr:.1f} s")
         degraded = bool(why)
         changed = degraded != st.degraded
-        # built directly (dataclasses.replace costs several µs more per step)
-        st = LinkHealthState(
+        # built directly (dataclasses.replace costs several µs more per step), every field
+        st = _build_state(
             degraded=degraded, reason=", ".join(why) if why else "",
             changed_s=now_s if changed else st.changed_s, next_request_s=nxt,
             pending_ns=pending, rtt_s=rtt, rtt_max_seen_s=top, rtt_measured=n, rtt_run=run,
             rtt_bad=bad, loss=loss, loss_bad=loss_bad, lag_base_s=base, lag_s=lag,
             lag_max_seen_s=lag_top, lag_since_s=lag_since, lag_bad=lag_bad,
             last_sample_s=last_t, last_arrival_s=last_arr, gap_bad=gap_bad)
+        if request is None and not changed:
+            return st, _QUIET  # (most steps: no object to build)
         return st, LinkHealthOutput(request, changed and degraded, changed and not degraded)

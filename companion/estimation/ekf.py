@@ -57,6 +57,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from scipy.stats import chi2
 
 from companion.estimation import ekf_jit as _jit
+from companion.frozen import builder
 from companion.geometry import GRAVITY_M_S2
 from companion.params import ParamGroup, param
 from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample, StateEstimate
@@ -683,7 +684,7 @@ def ekf_step(
                 n_pos_ok += 1
             else:
                 n_pos_gate += 1
-    new_state = EkfState(
+    new_state = _build_state(
         t_filter, x, p, accel, n_att_ok, n_pos_ok, n_att_rej, n_pos_rej, n_imu_rej,
         n_att_gate, n_pos_gate, nis_att, nis_pos,
     )
@@ -753,6 +754,7 @@ def _updates_filterpy(state: EkfState, kf: _Filter, accel: np.ndarray, n_sub: in
     return x, p, results
 
 
+_build_state = builder(EkfState)  # the per-step state, without the frozen __init__'s cost
 _NO_ROWS = np.zeros((0, _jit.N_MEAS_COLS))
 _NO_RES = np.zeros((0, 2))
 

@@ -58,6 +58,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from companion.frozen import builder
 from companion.geometry import wrap_pi
 from companion.mavlink.profile import (
     AutopilotProfile,
@@ -326,11 +327,14 @@ class OffboardState:
     degraded_s: float = NAN  # when the link was declared degraded (NaN: never)
 
 
+_build_state = builder(OffboardState)
+
+
 def _with_last_step(st: OffboardState, now_s: float) -> OffboardState:
-    """``replace(st, last_step_s=now_s)``, built directly: it runs every step, and
-    ``dataclasses.replace`` costs ~4 µs more (tests/test_companion_mavlink.py checks that
-    both give the same state)."""
-    return OffboardState(st.phase, st.since_s, st.started_s, now_s, st.stream_since_s,
+    """``replace(st, last_step_s=now_s)``, built directly (companion/frozen.py): it runs every
+    step, and ``dataclasses.replace`` costs ~4 µs more (tests/test_companion_mavlink.py
+    checks that both give the same state)."""
+    return _build_state(st.phase, st.since_s, st.started_s, now_s, st.stream_since_s,
                          st.pending, st.accepted_s, st.in_offboard, st.armed_seen, st.hold,
                          st.plan, st.settled_since_s, st.fly_t0_s, st.reason, st.handback_mode,
                          st.degraded_s)

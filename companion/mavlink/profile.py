@@ -50,6 +50,7 @@ from companion.geometry import GRAVITY_M_S2
 from companion.params import ConfigError
 from companion.types import TrajectoryPoint
 
+_F64 = np.dtype(np.float64)
 M = mavlink2
 NAN = float("nan")
 Target = tuple[int, int]  # (target_system, target_component)
@@ -503,11 +504,15 @@ class Px4Profile:
 
     def _motor_controls(self, omega_rad_s: Sequence[float]) -> list[float]:
         # Python floats: numpy's per-call overhead dominates on 8 values (this runs at 250 Hz)
-        w = omega_rad_s.tolist() if type(omega_rad_s) is np.ndarray else omega_rad_s
-        try:
-            w = [float(x) for x in w]
-        except (TypeError, ValueError):
-            w = []
+        if type(omega_rad_s) is np.ndarray and omega_rad_s.dtype == _F64 \
+                and omega_rad_s.ndim == 1:
+            w = omega_rad_s.tolist()  # already Python floats (the controllers' output)
+        else:
+            try:
+                w = [float(x) for x in (omega_rad_s.tolist() if type(omega_rad_s) is np.ndarray
+                                        else omega_rad_s)]
+            except (TypeError, ValueError):
+                w = []
         if len(w) != self.n_rotors or (type(omega_rad_s) is np.ndarray
                                        and omega_rad_s.ndim != 1):
             raise ValueError(f"motor command: {self.n_rotors} rotor speeds expected, got shape "

@@ -96,6 +96,7 @@ from companion.control.pid import (
     rate_step,
 )
 from companion.estimation.ekf import EkfConfig, EkfState, ekf_init, ekf_step
+from companion.frozen import builder
 from companion.geometry import GRAVITY_M_S2, euler_to_quat
 from companion.params import ConfigError, ParamGroup, param
 from companion.types import (
@@ -591,11 +592,15 @@ class _Work:
         return _freeze(self)
 
 
+# AutopilotState(...) without the frozen __init__'s ~6 µs (companion/frozen.py): twice a step
+_build_state = builder(AutopilotState)
+
+
 def _generate_copiers() -> tuple[Any, Any]:
     src = ("def _copy_in(w, st):\n" + "".join(f"    w.{n} = st.{n}\n" for n in _FIELDS)
            + "def _freeze(w):\n    return AutopilotState("
            + ", ".join(f"w.{n}" for n in _FIELDS) + ")\n")
-    ns: dict[str, Any] = {"AutopilotState": AutopilotState}
+    ns: dict[str, Any] = {"AutopilotState": _build_state}
     exec(compile(src, "<autopilot-state-copy>", "exec"), ns)  # noqa: S102 - fixed source
     return ns["_copy_in"], ns["_freeze"]
 
@@ -609,7 +614,7 @@ def _generate_offboard_setter() -> Any:
     changed = ("ob_target", "ob_prev_s", "ob_last_s")
     src = ("def _set_ob(st, ob_target, ob_prev_s, ob_last_s):\n    return AutopilotState("
            + ", ".join(n if n in changed else f"st.{n}" for n in _FIELDS) + ")\n")
-    ns: dict[str, Any] = {"AutopilotState": AutopilotState}
+    ns: dict[str, Any] = {"AutopilotState": _build_state}
     exec(compile(src, "<autopilot-state-set-ob>", "exec"), ns)  # noqa: S102 - fixed source
     return ns["_set_ob"]
 
