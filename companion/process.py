@@ -54,6 +54,7 @@ from companion.control.pid import PidController, PidGains, PidState, pid_cascade
 from companion.estimation.ekf import EkfConfig, EkfState, ekf_init, ekf_step, warm_up
 from companion.flightlog import FlightLog
 from companion.flightplan import load_flight_plan
+from companion.frozen import builder
 from companion.geo import GeoPoint, MapProjection
 from companion.geometry import body_z_ned, euler_to_quat
 from companion.linkhealth import (
@@ -337,7 +338,7 @@ class Companion:
             seen = self._ap_seen = (
                 ap, prof, prof.decode_mode(ap.base_mode, ap.custom_mode) if ap else None,
                 prof.check_autopilot(ap.autopilot) if ap else None)
-        inp = OffboardInputs(
+        inp = _build_inputs(  # (OffboardInputs: every field, by name)
             heartbeat_fresh=u.heartbeat_fresh, armed=ap.armed if ap else False, mode=seen[2],
             estimate=self.estimate, samples_fresh=u.samples_fresh,
             link_ready=u.streams_ready and self.profile.ready, acks=u.acks,
@@ -762,6 +763,7 @@ class Companion:
 
 
 _PHASES = tuple(p.value for p in Phase)
+_build_inputs = builder(OffboardInputs)  # every step: without the frozen __init__'s cost
 
 
 def _source(msg: Any) -> tuple[int, int]:

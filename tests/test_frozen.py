@@ -77,14 +77,18 @@ def _random_fields(cls: type, rng: np.random.Generator) -> dict:
     ("companion.linkhealth", "LinkHealthState"),
     ("companion.mavlink.offboard", "OffboardState"),
     ("companion.estimation.ekf", "EkfState"),
+    ("companion.mavlink.link", "LinkUpdate"),
+    ("companion.process", "OffboardInputs"),
 ])
 def test_the_hot_path_states_build_as_their_classes_do(where: str, name: str) -> None:
     import importlib
 
     mod = importlib.import_module(where)
     cls = getattr(mod, name)
+    build = {"LinkUpdate": "_build_update", "OffboardInputs": "_build_inputs"}.get(
+        name, "_build_state")
     values = _random_fields(cls, np.random.default_rng(len(name)))
-    built = mod._build_state(**values)
+    built = getattr(mod, build)(**values)
     assert type(built) is cls and built == cls(**values)
     for f in dataclasses.fields(cls):
         assert getattr(built, f.name) == values[f.name]

@@ -36,6 +36,7 @@ from companion.control import ndob_jit as _nj
 from companion.control.allocation import Allocator, MotorModel, UnlimitedAllocator
 from companion.control.base import ControlOutput, require_finite
 from companion.control.vehicle import VehicleModel
+from companion.frozen import builder
 from companion.geometry import GRAVITY_M_S2
 from companion.params import ParamGroup, param
 from companion.types import ActuatorCommand, StateEstimate, TrajectoryPoint, WrenchCommand
@@ -554,19 +555,20 @@ class NdobController:
             self._check_finite(est, ref, dt_s)
         tau = out[_O_TAU]
         omega = out[s_omega]
-        achieved = WrenchCommand(f_achieved, out[_O_TQACH])
+        # the seven result objects built without the frozen __init__'s cost (companion/frozen.py)
+        achieved = _wrench(f_achieved, out[_O_TQACH])
         if lagless:  # as the Python path: the realised wrench is the achieved one
             rotor_pred, tq_applied = omega, achieved.torque_frd_nm
         else:
             rotor_pred, tq_applied = out[s_pred], out[_O_TQA]
-        new_state = NdobState(
-            PositionLoopState(out[_O_ZP], out[_O_V], out[_O_U]),
-            AttitudeLoopState(out[_O_ZE], out[_O_W], out[_O_CF].reshape(3, 3)),
+        new_state = _ndob_state(
+            _pos_state(out[_O_ZP], out[_O_V], out[_O_U]),
+            _att_state(out[_O_ZE], out[_O_W], out[_O_CF].reshape(3, 3)),
             rotor_pred, f_applied, tq_applied, tau,
         )
-        return new_state, ControlOutput(
-            command=ActuatorCommand(omega, achieved),
-            requested=WrenchCommand(f, tau),
+        return new_state, _output(
+            command=_actuator(omega, achieved),
+            requested=_wrench(f, tau),
             euler_sp_rad=out[_O_EUL],
             d_p_hat_m_s2=out[_O_DP],
             d_eta_hat_rad_s2=out[_O_DETA],
@@ -661,3 +663,12 @@ class NdobController:
             d_eta_hat_rad_s2=np.array(d_eta),
         )
         return new_state, out
+
+
+# the compiled step's result objects (NdobController.step), built by companion/frozen.py
+_wrench = builder(WrenchCommand)
+_actuator = builder(ActuatorCommand)
+_output = builder(ControlOutput)
+_ndob_state = builder(NdobState)
+_pos_state = builder(PositionLoopState)
+_att_state = builder(AttitudeLoopState)

@@ -689,7 +689,7 @@ def ekf_step(
         n_att_gate, n_pos_gate, nis_att, nis_pos,
     )
     # state_estimate(new_state), inlined: x is read-only here
-    return new_state, StateEstimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
+    return new_state, _build_estimate(t_filter, x[0:3], x[3:6], x[6:9], x[9:12])
 
 
 def _checked_rows(state: EkfState, measurements: Sequence[Measurement], t_filter: float,
@@ -755,6 +755,7 @@ def _updates_filterpy(state: EkfState, kf: _Filter, accel: np.ndarray, n_sub: in
 
 
 _build_state = builder(EkfState)  # the per-step state, without the frozen __init__'s cost
+_build_estimate = builder(StateEstimate)
 _NO_ROWS = np.zeros((0, _jit.N_MEAS_COLS))
 _NO_RES = np.zeros((0, 2))
 

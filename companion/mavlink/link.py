@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.frozen import builder
 from companion.geometry import GRAVITY_M_S2
 from companion.mavlink.profile import (
     Command,
@@ -130,6 +131,10 @@ class SampleReject(enum.Enum):
     STALE = "stale"  # older than or as old as the last sample of its kind
 
 
+_attitude = builder(AttitudeSample)  # the 250 Hz samples, without the frozen __init__'s cost
+_imu = builder(ImuSample)
+
+
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -154,8 +159,8 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
         if not (-lim_a <= r <= lim_a and -lim_a <= y <= lim_a and -lim_p <= p <= lim_p
                 and -lim_w <= wr <= lim_w and -lim_w <= wp <= lim_w and -lim_w <= wy <= lim_w):
             return None, SampleReject.ABSURD
-        return AttitudeSample(msg.time_boot_ms / 1e3, np.array((r, p, y)),
-                              np.array((wr, wp, wy))), None
+        return _attitude(msg.time_boot_ms / 1e3, np.array((r, p, y)),
+                         np.array((wr, wp, wy))), None
     if mid == _ID_HIGHRES_IMU:  # 250 Hz too: written out as ATTITUDE
         if msg.fields_updated & _IMU_FIELDS != _IMU_FIELDS:
             return None, SampleReject.INCOMPLETE
@@ -167,8 +172,8 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
         if not (-lim_a <= ax <= lim_a and -lim_a <= ay <= lim_a and -lim_a <= az <= lim_a
                 and -lim_w <= gx <= lim_w and -lim_w <= gy <= lim_w and -lim_w <= gz <= lim_w):
             return None, SampleReject.ABSURD
-        return ImuSample(msg.time_usec / 1e6, np.array((ax, ay, az)),
-                         np.array((gx, gy, gz))), None
+        return _imu(msg.time_usec / 1e6, np.array((ax, ay, az)),
+                    np.array((gx, gy, gz))), None
     if mid == _ID_LOCAL_POSITION_NED:
         p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
         if not _finite(*p, *v):
@@ -415,6 +420,9 @@ class LinkUpdate:
     status_texts: tuple[StatusText, ...] = ()
     param_values: tuple[ParamValue, ...] = ()
     messages: tuple[Any, ...] = ()
+
+
+_build_update = builder(LinkUpdate)  # every step: without the frozen __init__'s cost
 
 
 @dataclass(slots=True)
@@ -696,9 +704,9 @@ class CompanionLink:
             self.stats.heartbeats_out += 1
             nxt = self._next_hb_s + self.heartbeat_period_s
             self._next_hb_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
-        return LinkUpdate(now_s, tuple(samples), tuple(acks), fresh, self._autopilot,
-                          self.samples_fresh(now_s), self._streams.ready, tuple(texts),
-                          tuple(pvals), tuple(others))
+        return _build_update(now_s, tuple(samples), tuple(acks), fresh, self._autopilot,
+                             self.samples_fresh(now_s), self._streams.ready, tuple(texts),
+                             tuple(pvals), tuple(others))
 
     def _stop_stream(self, msg_id: int, name: str) -> None:
         """Ask the autopilot to stop sending ``msg_id`` (queued after the other requests)."""
