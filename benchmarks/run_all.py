@@ -43,7 +43,9 @@ def main() -> int:
         ("step_costs", []),
         ("plant_costs", []),
         ("companion_cycle", []),
+        ("companion_cycle", ["--all-streams"]),
         ("jitter_floor", []),
+        ("handover_floor", []),
         ("realtime_factor", []),
         ("rotorpy_anchor", []),
         ("batch_throughput", ["--full"] if args.full else []),
@@ -55,7 +57,8 @@ def main() -> int:
     ]
     failed = []
     for name, extra in plan:
-        path = out / f"{name}{''.join('_' + a.lstrip('-') for a in extra if a == '--direct')}.txt"
+        tags = "".join("_" + a.lstrip("-") for a in extra if a in ("--direct", "--all-streams"))
+        path = out / f"{name}{tags}.txt"
         cmd = [sys.executable, str(HERE / f"{name}.py"), *extra]
         print(f"\n=== {name}: {' '.join(cmd[1:])} (load {_load()})", flush=True)
         t0 = time.monotonic()

@@ -223,7 +223,7 @@ class Plant:
     __slots__ = ("_airframe", "_actuators", "_ground_z_m", "_n", "_m", "_inv_m", "_j",
                  "_inv_j", "_gyro", "_clin", "_cquad", "_eff", "_wmin", "_wmax", "_tau_up",
                  "_tau_down", "_deriv", "_yaw_arm", "_eff_cols", "_lag", "_jit",
-                 "_steps_kernel")
+                 "_steps_kernel", "_forces_of")
 
     def __init__(self, airframe: Airframe, actuators: ActuatorModel = "rotors",
                  ground_z_m: float | None = None, *, jit: bool = True) -> None:
@@ -266,6 +266,8 @@ class Plant:
         self._jit: tuple | None = None
         if jit and actuators == "rotors":
             self._jit = self._jit_setup()
+        # the last specific_force_of: (its pending, the forces), for output_of of the same step
+        self._forces_of: tuple = (None, None)
 
     @property
     def airframe(self) -> Airframe:
@@ -304,7 +306,8 @@ class Plant:
         :meth:`step`'s)."""
         if pending[0]:
             return self._finish_output(*pending[1])
-        return self._output(*pending[1])
+        last = self._forces_of
+        return self._output(*pending[1], forces=last[1] if last[0] is pending else None)
 
     def step_deferred(self, state: RigidBodyState, cmd: ActuatorCommand, ext: ExternalInputs,
                       dt_s: float) -> tuple[RigidBodyState, tuple]:
@@ -746,13 +749,15 @@ class Plant:
     def _output(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
                 qz: float, wx: float, wy: float, wz: float,
                 u: tuple[float, float, float, float], c: tuple[float, ...], thrust_n: float,
-                torque: tuple[float, float, float], on_ground: bool) -> PlantOutput:
-        """Free-flight :class:`PlantOutput` at ``(v, q, ω)`` (q unit) with stage input ``u``."""
+                torque: tuple[float, float, float], on_ground: bool,
+                forces: tuple[float, ...] | None = None) -> PlantOutput:
+        """Free-flight :class:`PlantOutput` at ``(v, q, ω)`` (q unit) with stage input ``u``
+        (``forces``: :meth:`_free_forces` of these arguments, if already computed)."""
         anx, any_, anz = c[6:9]
         thr, alx, aly, alz = u
         gx_, gy_, gz_ = self._gyro
         (r00, r01, r02, r10, r11, r12, r20, r21, r22, sx, sy, sz, dx, dy, dz, sfx, sfy,
-         sfz) = self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, thr)
+         sfz) = forces or self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, thr)
         ax = r00 * sx + r01 * sy + r02 * sz + anx
         ay = r10 * sx + r11 * sy + r12 * sz + any_
         az = r20 * sx + r21 * sy + r22 * sz + anz
@@ -775,7 +780,9 @@ class Plant:
             sf = self._finish_output(*pending[1]).specific_force_frd_m_s2.tolist()
             return sf[0], sf[1], sf[2]
         vx, vy, vz, qw, qx, qy, qz, _, _, _, u, c = pending[1][:12]
-        return self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, u[0])[15:18]
+        f = self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, u[0])
+        self._forces_of = (pending, f)  # output_of(pending), if asked next, reuses them
+        return f[15:18]
 
     def _free_forces(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
                      qz: float, c: tuple[float, ...], thr: float) -> tuple[float, ...]:

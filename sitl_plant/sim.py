@@ -86,6 +86,8 @@ class Simulation:
         self._zero_checked = self.plant.check_external(ZERO_EXTERNAL_VALUES)
         self._scale = disturbance_scale
         self.switches = SimSwitches()
+        # external_ahead: (first step, the model they came from, [(values, checked), ...])
+        self._ext_ahead: tuple[int, object, list] | None = None
 
     def set_switches(self, switches: SimSwitches) -> None:
         """Apply the disturbance switches from now on (models rebuilt with the same seeds,
@@ -134,9 +136,26 @@ class Simulation:
         end. A non-finite command raises ValueError and changes nothing."""
         return self._step(self.plant.check_command(cmd))
 
+    def external_ahead(self, n_steps: int) -> None:
+        """Compute the external inputs of the next ``n_steps`` physics steps now: they depend
+        on time alone, so the lockstep plant makes them while its peer steps, and
+        :meth:`advance` takes them from here (the same values: the same calls, made earlier;
+        a change of the disturbance models in between, :meth:`set_switches`, discards them)."""
+        i0 = self.step_index - self._i0
+        self._ext_ahead = (i0, self.disturbance,
+                           [self._external_now(i0 + j) for j in range(n_steps)])
+
     def _external(self, i: int) -> tuple[tuple[float, ...], tuple]:
         """The external input values of step ``i`` (counted from the end of the pre-roll)
         and their checked form for the plant (zero before the scenario starts)."""
+        ahead = self._ext_ahead
+        if ahead is not None and ahead[1] is self.disturbance:
+            j = i - ahead[0]
+            if 0 <= j < len(ahead[2]):
+                return ahead[2][j]
+        return self._external_now(i)
+
+    def _external_now(self, i: int) -> tuple[tuple[float, ...], tuple]:
         ts = i * self.dt_s - self.scenario_start_s
         if ts < 0.0:
             return ZERO_EXTERNAL_VALUES, self._zero_checked

@@ -689,8 +689,12 @@ def test_flat_step_and_deferred_output_equal_step_bit_for_bit():
         out2 = plant.output_of(pending)
         for f in dataclasses.fields(PlantOutput):
             assert np.array_equal(getattr(out2, f.name), getattr(out, f.name)), f.name
-        # the IMU's shortcut: the same floats, on the ground and in free flight
+        # the IMU's shortcut: the same floats, on the ground and in free flight; and the
+        # output built after it (from the forces it computed) is the same output again
         assert plant.specific_force_of(pending) == tuple(out.specific_force_frd_m_s2.tolist())
+        out3 = plant.output_of(pending)
+        for f in dataclasses.fields(PlantOutput):
+            assert np.array_equal(getattr(out3, f.name), getattr(out, f.name)), f.name
         on_ground += out.on_ground
     assert 5 <= on_ground <= 55  # both kinds of output were compared
     assert ExternalInputs.from_values(ext.values()).values() == ext.values()

@@ -153,3 +153,31 @@ class _Counting:
 
     def __getattr__(self, name):
         return getattr(self._plant, name)
+
+
+def test_external_inputs_made_ahead_fly_the_same_and_a_switch_discards_them():
+    """Simulation.external_ahead (the lockstep plant's, while its peer steps) gives advance()
+    the same inputs it would compute itself; a disturbance switch in between discards them
+    (the switched models act at once)."""
+    sc = load_scenario("paper")
+    runs = []
+    for ahead in (False, True):
+        sim = Simulation(sc, preroll_steps=10, scenario_start_s=0.0)
+        ctrl = build_controller("pid", sc)
+        st = ctrl.init(truth_estimate(0.0, sim.state))
+        states, samples = [], []
+        for k in range(150):
+            st, out = ctrl.step(st, truth_estimate(sim.time_s, sim.state),
+                                sc.trajectory.sample(max(sim.time_s, 0.0)), sc.control_dt_s)
+            if ahead:
+                sim.external_ahead(sc.control_every)
+            if k == 100:  # the paper profile off from here: what was made ahead is stale
+                sim.set_switches(dataclasses.replace(sim.switches, paper=0))
+            samples += [(type(m).__name__, m.time_s, *np.concatenate(
+                [np.ravel(getattr(m, f.name)) for f in dataclasses.fields(m)[1:]]).tolist())
+                for m in sim.advance(out.command, sc.control_every)]
+            states.append(_vec(sim.state) + np.array(sim.ext.values()).tobytes())
+        runs.append((states, samples))
+    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
+    # the switch did act: the paper scenario has no other disturbance, so its inputs are 0
+    assert not np.array(sim.ext.values()).any()

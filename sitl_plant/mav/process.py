@@ -254,8 +254,10 @@ class PlantProcess:
         if self.tlog is not None:
             self.tlog.flush()
         if self.peer is not None:
-            # the next step's EKF step (on the samples just released), while the peer steps
+            # the next step's EKF step (on the samples just released) and external inputs
+            # (functions of time), while the peer steps
             self._ahead = srv.autopilot.estimate_ahead(srv.state, self.pending, self.sim.time_s)
+            self.sim.external_ahead(self.every)
 
     def _tick_at(self, t: float) -> Callable[[], None]:
         def tick() -> None:
