@@ -586,6 +586,8 @@ class MissionServer:
 
     def poll_result(self, now_s: float) -> MissionResult:
         """Re-send due requests, abandon uploads out of retries, forget stale transfers."""
+        if not (self._uploads or self._downloads or self._completed):
+            return _NOTHING  # (the plant polls every step; usually no transfer is open)
         out: list[Outgoing] = []
         errors: list[str] = []
         for peer, up in list(self._uploads.items()):
