@@ -122,10 +122,10 @@ _ID_GPS_GLOBAL_ORIGIN = M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 _ID_EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
 # what the companion reads from the autopilot besides CompanionLink's own (stop_unread)
-_READS = frozenset((_ID_TIMESYNC, _ID_GPS_GLOBAL_ORIGIN, _ID_EXTENDED_SYS_STATE,
-                    *MISSION_CLIENT_READS, *(M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
-                                             M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
-                                             M.MAVLINK_MSG_ID_PARAM_SET)))
+_READS = MISSION_CLIENT_READS | {
+    _ID_TIMESYNC, _ID_GPS_GLOBAL_ORIGIN, _ID_EXTENDED_SYS_STATE,
+    M.MAVLINK_MSG_ID_PARAM_REQUEST_READ, M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+    M.MAVLINK_MSG_ID_PARAM_SET}
 
 
 @dataclass(frozen=True, slots=True)
@@ -382,9 +382,7 @@ class Companion:
     def _link_health(self, u: LinkUpdate, now_s: float) -> str | None:
         """Step the link monitor (TIMESYNC request out when due); the reason the link is
         degraded, or None."""
-        st = self.state  # (self.finished, inlined: this runs every step)
-        if self.health is None or self.health_state is None or (
-                st.phase.terminal if st is not None else self.fatal is not None):
+        if self.health is None or self.health_state is None or self.finished:
             return None  # (done or aborted: nothing more is sent but the heartbeat)
         times = tuple(s.time_s for s in u.samples if isinstance(s, AttitudeSample))
         self.health_state, out = self.health.step(

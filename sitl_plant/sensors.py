@@ -294,9 +294,6 @@ class SensorSuite:
         objects nobody reads). Returned in release order (ties: in the order taken, IMU
         before ATTITUDE before LOCAL_POSITION). Arrays are fresh.
         """
-        if t_s < self._next_event:
-            return []
-
         def kinematics() -> list[float]:
             st = state() if callable(state) else state
             return [*st.pos_ned_m.tolist(), *st.vel_ned_m_s.tolist(), *st.q_wxyz.tolist(),

@@ -723,12 +723,11 @@ class CompanionLink:
             self.stats.rejected[f"{kind}: {why.value if why else '?'}"] += 1
             return
         kind = _KIND[type(sample)]
-        t = sample.time_s
         last = self._last_time.get(kind)
-        if not (last is None or t > last or t < last - _REBOOT_JUMP_S):  # (_is_new, inlined)
+        if not self._is_new(kind, sample.time_s):
             self.stats.rejected[f"{kind}: {SampleReject.STALE.value}"] += 1
             return
-        if last is not None and t <= last:
+        if last is not None and sample.time_s <= last:
             self.stats.clock_resets += 1
             self._log(f"{kind} clock went back {last - sample.time_s:.3f} s: "
                       "autopilot restarted?")

@@ -504,17 +504,14 @@ class Px4Profile:
 
     def _motor_controls(self, omega_rad_s: Sequence[float]) -> list[float]:
         # Python floats: numpy's per-call overhead dominates on 8 values (this runs at 250 Hz)
-        if type(omega_rad_s) is np.ndarray and omega_rad_s.dtype == _F64 \
-                and omega_rad_s.ndim == 1:
-            w = omega_rad_s.tolist()  # already Python floats (the controllers' output)
-        else:
-            try:
-                w = [float(x) for x in (omega_rad_s.tolist() if type(omega_rad_s) is np.ndarray
-                                        else omega_rad_s)]
+        arr = type(omega_rad_s) is np.ndarray
+        w = omega_rad_s.tolist() if arr else omega_rad_s
+        if not (arr and omega_rad_s.dtype == _F64 and omega_rad_s.ndim == 1):
+            try:  # (a float64 vector's tolist() is Python floats already: the usual case)
+                w = [float(x) for x in w]
             except (TypeError, ValueError):
                 w = []
-        if len(w) != self.n_rotors or (type(omega_rad_s) is np.ndarray
-                                       and omega_rad_s.ndim != 1):
+        if len(w) != self.n_rotors or (arr and omega_rad_s.ndim != 1):
             raise ValueError(f"motor command: {self.n_rotors} rotor speeds expected, got shape "
                              f"{np.shape(omega_rad_s)}")
         if not math.isfinite(sum(w)) and not all(map(math.isfinite, w)):  # (sum: fast path)
