@@ -186,15 +186,20 @@ class Simulation:
         while k < n_steps:
             m = self._quiet_steps(n_steps - k)
             if m > 1:
-                k += self._batch(checked, m)
+                done = self._batch(checked, m)
+                k += done
+                if done == m:  # the batch's last step made too: the sensors' turn
+                    released.extend(self.sensors.poll_flat(
+                        (self.step_index - self._i0) * self.dt_s, self._kinematics, self._sf))
+                    continue
             released.extend(self._step(checked))
             k += 1
         return released
 
     def _quiet_steps(self, most: int) -> int:
         """How many of the next ``most`` steps end before the sensors' next sample, plus one
-        (the batch's last step, after which they are polled as usual: what was released
-        meanwhile comes then, in the same order)."""
+        (the batch's last step, after which they are polled: what was released meanwhile
+        comes then, in the same order)."""
         nxt = self.sensors.next_sample_s
         i = self.step_index - self._i0
         dt = self.dt_s
@@ -204,15 +209,17 @@ class Simulation:
         return m
 
     def _batch(self, checked: tuple, m: int) -> int:
-        """Make up to ``m - 1`` steps (all but the batch's last, which :meth:`_step` makes and
-        after which the sensors are polled) in one kernel call; returns the number made (fewer
-        at a step that is not free flight: :meth:`_step` makes that one)."""
+        """Make up to ``m`` steps in one kernel call (the sensors polled by the caller after
+        the last); returns the number made: fewer at a step that is not free flight, which
+        :meth:`_step` makes then."""
         i0 = self.step_index - self._i0
-        exts = [self._external(i0 + j)[1] for j in range(m - 1)]
-        y, w, pending, done = self.plant.flat_steps(self._y, self._w, checked, exts, self.dt_s)
+        exts = [self._external(i0 + j) for j in range(m)]
+        y, w, pending, done = self.plant.flat_steps(self._y, self._w, checked,
+                                                    [e[1] for e in exts], self.dt_s)
         if done:
             self._y, self._w = y, w
             self._pending = pending  # (None after an early stop: _step comes next)
             self._state = self._output = self._ext = None
+            self._ext_values = exts[done - 1][0]
             self.step_index += done
         return done
