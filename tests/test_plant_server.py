@@ -160,6 +160,38 @@ def test_offboard_nan_setpoint_is_rejected_and_nothing_moves(rig):
     assert math.isclose(of(got, "GLOBAL_POSITION_INT")[-1].relative_alt * 1e-3, 0.0, abs_tol=0.1)
 
 
+class _Tel:
+    def __init__(self, yaw_rad: float) -> None:
+        self.euler_rad = (0.0, 0.0, yaw_rad)
+        self.pos_ned_m = (10.0, -5.0, -3.0)
+
+
+def _body_setpoint(frame: int, x: float, vx: float, mask: int = 0b110_000_000) -> object:
+    # position and velocity used, acceleration ignored (PX4's type_mask bits)
+    return M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, frame, mask, x, 0.0, 0.0, vx, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_body_frame_setpoints_rotate_by_the_heading_and_non_finite_ones_are_refused():
+    import warnings
+
+    from sitl_plant.mav.server import _offboard_target
+
+    yaw = math.pi / 2  # heading east: body forward is +east
+    tgt = _offboard_target(_body_setpoint(M.MAV_FRAME_BODY_OFFSET_NED, 2.0, 1.5),
+                           lambda: _Tel(yaw))
+    assert tgt.pos_ned_m == pytest.approx([10.0, -3.0, -3.0], abs=1e-12)
+    assert tgt.vel_ned_m_s == pytest.approx([0.0, 1.5, 0.0], abs=1e-12)
+    calls = []
+    for bad in (math.inf, NAN):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no numpy warning on the way to the refusal
+            with pytest.raises(ValueError, match="vel_ned_m_s: non-finite"):
+                _offboard_target(_body_setpoint(M.MAV_FRAME_BODY_NED, 1.0, bad),
+                                 lambda: calls.append(1) or _Tel(yaw))
+    assert calls == []  # refused before the telemetry is asked for
+
+
 def test_garbage_on_the_link_changes_nothing(rig):
     rig.run(0.2)
     rig.client.transport.send(bytes(range(256)) * 4)

@@ -529,6 +529,10 @@ def _offboard_target(msg: Any, telemetry: Callable[[], Any]) -> Any | None:
         yaw = None if tm & (1 << 10) else float(msg.yaw)
         yaw_rate = None if tm & (1 << 11) else float(msg.yaw_rate)
         if msg.coordinate_frame in body:  # as PX4: body axes rotated by the heading only
+            for name, v in (("pos_ned_m", pos), ("vel_ned_m_s", vel), ("acc_ned_m_s2", acc)):
+                if v is not None and not math.isfinite(sum(v.tolist())):
+                    # refused as the core refuses it, before the rotation computes with it
+                    raise ValueError(f"{name}: non-finite value in {v.tolist()}")
             tel = telemetry()
             psi = float(tel.euler_rad[2])
             c, s = math.cos(psi), math.sin(psi)
