@@ -46,6 +46,8 @@ def main() -> int:
         ("companion_cycle", ["--all-streams"]),
         ("jitter_floor", []),
         ("handover_floor", []),
+        ("codec_costs", []),
+        ("cache_penalty", []),
         ("realtime_factor", []),
         ("rotorpy_anchor", []),
         ("batch_throughput", ["--full"] if args.full else []),
