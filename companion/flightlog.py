@@ -78,6 +78,10 @@ def read_csv_rows(path: Path, columns: tuple[str, ...] | None = None
         header = tuple(line.strip().split(","))
         if columns is not None and header != columns:
             raise ValueError(f"{path}: unexpected columns")
+        start = fh.tell()
+        if not fh.read(1):  # the header alone (no row written yet): no rows, and no warning
+            return comments, header, np.empty((0, len(header)))
+        fh.seek(start)
         data = np.loadtxt(fh, delimiter=",", ndmin=2)
     return comments, header, data.reshape(-1, len(header))
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -77,6 +78,12 @@ def test_mission_items_become_ned_points_from_takeoff_to_land():
 
 def test_flight_log_reads_back_while_and_after_writing(tmp_path):
     path = tmp_path / "c.csv"
+    log = FlightLog(path, ("connecting", "fly"), background=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the header alone: no rows, quietly
+        phases, rows = read_flight_log(path)
+    assert phases == ("connecting", "fly") and rows.shape == (0, len(COLUMNS))
+    log.close()
     log = FlightLog(path, ("connecting", "fly"))
     z = np.zeros(3)
     ref = TrajectoryPoint(np.array([1.0, 2.0, -3.0]), z, z, z, 0.5)
