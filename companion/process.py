@@ -201,6 +201,7 @@ class Companion:
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
         self._lockstep = False
+        self._streams_were_ready = False  # the link monitor counts samples from then on
         self.link = CompanionLink(
             companion_connection(transport, clock=clock or self._clock, signing=signing,
                                  allow_sources=allow_sources, log=self._log), log=self._log,
@@ -384,7 +385,14 @@ class Companion:
         degraded, or None."""
         if self.health is None or self.health_state is None or self.finished:
             return None  # (done or aborted: nothing more is sent but the heartbeat)
-        times = tuple(s.time_s for s in u.samples if isinstance(s, AttitudeSample))
+        # Attitude samples count from the moment our stream requests were answered: before,
+        # ATTITUDE comes at the autopilot's default rate, which the monitor's loss ratio
+        # (against LH_ATT_T) would take for loss (a lost request, retried, can make that
+        # last a second and more).
+        if not self._streams_were_ready:
+            self._streams_were_ready = u.streams_ready
+        times = tuple(s.time_s for s in u.samples if isinstance(s, AttitudeSample)) \
+            if self._streams_were_ready else ()
         self.health_state, out = self.health.step(
             self.health_state, LinkHealthInputs(tuple(self._timesync_answers), times), now_s)
         self._timesync_answers.clear()

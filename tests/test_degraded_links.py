@@ -241,6 +241,29 @@ def test_clean_link_in_process_never_degraded() -> None:
     assert hs.rtt_max_seen_s <= 2 * DT + 1e-9 and hs.loss < 0.05 and hs.lag_max_seen_s < 0.01
 
 
+def test_samples_before_the_stream_requests_are_answered_are_not_taken_for_loss() -> None:
+    # Everything the companion sends lost for 1.95 s (its stream requests retried, the last
+    # attempt before it gives up gets through): meanwhile ATTITUDE comes at the autopilot's
+    # default onboard rate, 100 Hz against the monitor's 250 Hz (LH_ATT_T), which is no loss
+    # of the link (counted as such, the ratio passed LH_LOSS_MAX at 1.8 s); the monitor counts
+    # samples once the requests are answered.
+    rig = Rig(CompanionConfig(mode="attitude", duration_s=5.0))
+    comp_end = rig.ends[1]
+    comp_end.impairment = LinkImpairment(loss=1.0)
+    try:
+        rig.run(1.95)
+        hs = rig.comp.health_state
+        assert hs is not None and hs.loss == 0.0 and not hs.degraded
+        assert rig.comp.link.stats.samples["attitude"] > 150  # they did come, at the default rate
+        comp_end.impairment = LinkImpairment()
+        rig.run_until(lambda: rig.comp.phase is Phase.GOTO_START, 10.0)
+    finally:
+        rig.close()
+    hs = rig.comp.health_state
+    assert hs is not None and not hs.degraded and hs.loss < 0.05, hs
+    assert not any("link degraded" in s for s in rig.logs), rig.logs
+
+
 # ------------------------------------------------------------------------------------------
 # the offboard machine's reaction (pure)
 # ------------------------------------------------------------------------------------------
