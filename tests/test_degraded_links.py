@@ -338,6 +338,11 @@ def test_machine_degraded_before_offboard_never_takes_control() -> None:
 
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "sitl_plant" / "scenarios"
 QUICK_START_S = 18.0  # the climb to the paper helix's start takes ~15 s
+# Under 20 % loss each way the start-up exchanges are retried (presumably arming and mode,
+# every 0.5 s): the climb ended up to 3.2 s after 18 s in 9 of 14 runs, and a vehicle that
+# joins the moving reference late carries that transient into the metrics window (max e_p
+# 0.059-0.104 m late, against 0.047-0.049 m in the runs on time).
+LOSSY_START_S = 24.0
 
 
 def short_paper(tmp_path: Path, duration_s: float) -> Path:
@@ -376,7 +381,7 @@ def test_latency_through_the_bridge_from_the_start_companion_refuses_to_fly(tmp_
     assert "--latency-ms" in bridge and "companion=50" in bridge
 
 
-@pytest.mark.slow  # real time, ~35 s
+@pytest.mark.slow  # real time, ~40 s
 def test_attitude_mode_through_a_lossy_duplicating_reordering_bridge_stays_in_bound(tmp_path):
     """20 % loss, 10 % duplicates, 10 % reordered (50 ms), each way: attitude mode keeps
     the paper bound ×2 and the link monitor does not trip."""
@@ -386,12 +391,13 @@ def test_attitude_mode_through_a_lossy_duplicating_reordering_bridge_stays_in_bo
     sc = load_scenario(short_paper(tmp_path, 8.0))
     imp = LinkImpairment(loss=0.2, duplicate=0.1, reorder=0.1)
     run = fly_mavlink(sc, "ndob", tmp_path / "f", mode="attitude", realtime=True, link=imp,
-                      scenario_start_s=QUICK_START_S)
+                      scenario_start_s=LOSSY_START_S)
     log = (tmp_path / "f" / "companion.log").read_text(encoding="utf-8")
     m = run.metrics
     print(f"\nattitude, loss 20 % + dup 10 % + reorder 10 %, real time: max e_p "
           f"{m.max_pos_error_m:.4f} m, rms {m.rms_pos_error_m:.4f} m")
     assert "link degraded" not in log and "Offboard: done" in log, log[-600:]
+    assert " s late" not in log, "on the helix after the scenario started: " + log[-600:]
     assert m.max_pos_error_m < BOUND_M
     stats = json.loads((tmp_path / "f" / "bridge_stats.json").read_text())
     assert "companion" in json.dumps(stats)
