@@ -18,32 +18,16 @@ import argparse
 import time
 
 import numpy as np
+from companion_cycle import CyclePair  # this folder (the script's, or put on sys.path)
 
 from companion.estimation import ekf_jit
-from companion.mavlink.offboard import Phase
-from companion.process import Companion, CompanionConfig
-from mavlink_bridge.transport import MemoryTransport
-from sitl_plant.autopilot.geo import GeoPoint
-from sitl_plant.mav.process import PX4_HOME, LinkSpec, PlantProcess
-
-DT = 0.004
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
     args = ap.parse_args()
-    k = [0]
-
-    def now() -> float:
-        return k[0] * DT
-
-    a, b = MemoryTransport.pair(clock=now)
-    proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
-                        home=GeoPoint(*PX4_HOME), transports={"onboard": a}, log=lambda s: None)
-    comp = Companion(b, CompanionConfig(mode="motors", controller="ndob", duration_s=None,
-                                        stop_unread_streams=True),
-                     clock=now, log=lambda s: None)
+    pair = CyclePair("motors")
     kern = ekf_jit.kernel()
     situ: list[float] = []
     again: list[float] = []
@@ -60,20 +44,14 @@ def main() -> None:
 
     original = ekf_jit.kernel
     try:
-        while comp.phase is not Phase.FLY:
-            proc.control_step()
-            k[0] += 1
-            comp.step(now())
-            if k[0] > 30 / DT:
-                raise SystemExit(f"no FLY after 30 s: {comp.phase}")
+        pair.fly()
         ekf_jit.kernel = lambda: timed  # ekf_step looks the kernel up at each call
         for _ in range(args.steps):
-            proc.control_step()
-            k[0] += 1
-            comp.step(now())
+            pair.plant_step()
+            pair.comp.step(pair.now())
     finally:
         ekf_jit.kernel = original
-        proc.close()
+        pair.close()
     s, r = np.median(situ) * 1e6, np.median(again) * 1e6
     print(f"EKF kernel, {len(situ)} calls (plant and companion): in the loop p50 {s:.1f} µs, "
           f"the same call again at once p50 {r:.1f} µs, ratio {s / r:.2f}")

@@ -29,6 +29,42 @@ from sitl_plant.mav.process import PX4_HOME, LinkSpec, PlantProcess
 DT = 0.004
 
 
+class CyclePair:
+    """A ``sitl-plant`` process object and a ``Companion`` (NDOB) on an in-memory MAVLink
+    link, on one simulated clock (``k`` control steps of ``DT``); also used by
+    benchmarks/cache_penalty.py."""
+
+    def __init__(self, mode: str = "motors", *, stop_unread_streams: bool = True) -> None:
+        self.k = 0
+        a, b = MemoryTransport.pair(clock=self.now)
+        self.proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
+                                 home=GeoPoint(*PX4_HOME), transports={"onboard": a},
+                                 log=lambda s: None)
+        self.comp = Companion(b, CompanionConfig(mode=mode, controller="ndob",
+                                                 duration_s=None,
+                                                 stop_unread_streams=stop_unread_streams),
+                              clock=self.now, log=lambda s: None)
+
+    def now(self) -> float:
+        return self.k * DT
+
+    def plant_step(self) -> None:
+        """The plant's control step, then the clock on to the companion's turn."""
+        self.proc.control_step()
+        self.k += 1
+
+    def fly(self, timeout_s: float = 30.0) -> None:
+        """Step both until the companion flies the trajectory (SystemExit after timeout_s)."""
+        while self.comp.phase is not Phase.FLY:
+            self.plant_step()
+            self.comp.step(self.now())
+            if self.k > timeout_s / DT:
+                raise SystemExit(f"no FLY after {timeout_s:g} s: {self.comp.phase}")
+
+    def close(self) -> None:
+        self.proc.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=5000)
@@ -38,37 +74,22 @@ def main() -> None:
                          "default: the companion stops what it does not read, as sitl-flight "
                          "runs it on a link of its own")
     args = ap.parse_args()
-    k = [0]
-
-    def now() -> float:
-        return k[0] * DT
-
-    a, b = MemoryTransport.pair(clock=now)
-    proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
-                        home=GeoPoint(*PX4_HOME), transports={"onboard": a}, log=lambda s: None)
-    comp = Companion(b, CompanionConfig(mode=args.mode, controller="ndob", duration_s=None,
-                                        stop_unread_streams=not args.all_streams),
-                     clock=now, log=lambda s: None)
+    pair = CyclePair(args.mode, stop_unread_streams=not args.all_streams)
+    comp = pair.comp
     try:
-        while comp.phase is not Phase.FLY:
-            proc.control_step()
-            k[0] += 1
-            comp.step(now())
-            if k[0] > 30 / DT:
-                raise SystemExit(f"no FLY after 30 s: {comp.phase}")
+        pair.fly()
         gc.collect()
         gc.freeze()
         cycle = np.empty(args.steps)
         for i in range(args.steps):
-            proc.control_step()
-            k[0] += 1
+            pair.plant_step()
             t0 = time.perf_counter()
-            comp.step(now())
+            comp.step(pair.now())
             cycle[i] = time.perf_counter() - t0
         if comp.phase is not Phase.FLY:
             raise SystemExit(f"left FLY: {comp.phase}")
     finally:
-        proc.close()
+        pair.close()
     us = cycle * 1e6
     streams = "all onboard streams" if args.all_streams else "unread streams stopped"
     print(f"companion cycle ({args.mode}, NDOB, FLY, {streams}, {args.steps} steps, warm, "
