@@ -7,9 +7,11 @@ A lockstep step hands over twice: the plant's tick to the companion, the compani
 back. This times the bare mechanism: two processes bouncing a 100-byte datagram over
 loopback UDP (as sitl-plant and companion do), each blocking in ``recv`` until it arrives,
 and for comparison an AF_UNIX datagram pair and a pair of pipes. Printed: the round trip's
-p50/p90/p99, i.e. two hand-overs, which no change to the project's code can remove; the
-lockstep floor (10x real time: 400 µs per 4 ms step) has to fit the plant's and the
-companion's work into what is left.
+p50/p90/p99, i.e. two hand-overs, first as an ordinary process sees them, then with the
+CPU latency request held (PM QoS, ``mavlink_bridge.sched.hold_cpu_latency``), as the
+lockstep plant and companion hold it: that second figure is the part of a lockstep step
+that no change to the project's code can remove. (The request lasts while this process
+lives, so the order is fixed; another process holding it makes both figures alike.)
 """
 
 from __future__ import annotations
@@ -76,12 +78,23 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--round-trips", type=int, default=20000)
     args = ap.parse_args()
-    for kind, label in (("udp", "loopback UDP (the project's)"), ("unix", "AF_UNIX datagram"),
-                        ("pipe", "two pipes")):
-        us = round_trips(kind, args.round_trips)[100:] * 1e6  # (the first ones warm up)
-        p50, p90, p99 = np.percentile(us, [50, 90, 99])
-        print(f"round trip, {label:28s}: p50 {p50:6.1f} µs  p90 {p90:6.1f}  p99 {p99:6.1f}"
-              f"  (one hand-over ≈ {p50 / 2:.0f} µs)")
+    from mavlink_bridge.sched import hold_cpu_latency
+
+    for held in (False, True):
+        if held:
+            what = hold_cpu_latency()
+            if what != "CPU latency 0 µs":
+                print(f"(not repeated with the CPU latency request: {what})")
+                return
+            print("with the CPU latency request held, as the lockstep processes hold it:")
+        else:
+            print("an ordinary process (no CPU latency request):")
+        for kind, label in (("udp", "loopback UDP (the project's)"),
+                            ("unix", "AF_UNIX datagram"), ("pipe", "two pipes")):
+            us = round_trips(kind, args.round_trips)[100:] * 1e6  # (the first ones warm up)
+            p50, p90, p99 = np.percentile(us, [50, 90, 99])
+            print(f"  round trip, {label:28s}: p50 {p50:6.1f} µs  p90 {p90:6.1f}  "
+                  f"p99 {p99:6.1f}  (one hand-over ≈ {p50 / 2:.0f} µs)")
 
 
 if __name__ == "__main__":

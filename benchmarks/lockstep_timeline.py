@@ -9,7 +9,11 @@ each started through this file with a few of its methods wrapped to record CLOCK
 marks (comparable across the processes of one machine). Afterwards the marks of ``--steps``
 steps of the FLY part are matched step by step and the median of each segment is printed:
 the plant's serial part, the hand-over to the companion, the companion's parts, the
-hand-over back. The wrappers cost ~1 µs per mark; the flight itself is unchanged.
+hand-over back; each hand-over split into the wake-up and the read that brought the frames
+(reading, pymavlink's decode, the delivery). Then the plant's work after its tick (the other
+links' telemetry, the truth row, the next step's EKF step made ahead), which overlaps the
+companion's step, and how often it was not done when the answer came. The wrappers cost
+~1 µs per mark; the flight itself is unchanged.
 """
 
 from __future__ import annotations
@@ -28,12 +32,14 @@ HERE = Path(__file__).resolve()
 
 # (module, attribute path, mark before, mark after) per process
 _MARKS = {
-    "plant": [("sitl_plant.mav.process", "PlantProcess._await_peer", None, "answer"),
+    "plant": [("sitl_plant.mav.process", "PlantProcess._await_peer", "wait0", "answer"),
               ("sitl_plant.autopilot.core", "Autopilot.step", "ap0", "ap1"),
               ("sitl_plant.sim", "Simulation.advance", None, "physics"),
               ("sitl_plant.mav.server", "AutopilotServer._publish_common", None, "common"),
-              ("sitl_plant.mav.process", "PlantProcess._send_tick", None, "tick")],
-    "companion": [("companion.process", "Companion._receive", "rx0", "rx1"),
+              ("sitl_plant.mav.process", "PlantProcess._send_tick", None, "tick"),
+              ("sitl_plant.mav.server", "AutopilotServer.poll_links", "pl0", "pl1")],
+    "companion": [("mavlink_bridge.connection", "MavConnection.poll", "cp0", "cp1"),
+                  ("companion.process", "Companion._receive", "rx0", "rx1"),
                   ("companion.process", "Companion._estimate", None, "ekf"),
                   ("companion.process", "Companion._link_health", None, "health"),
                   ("companion.process", "Companion._setpoint", "sp0", "sp1"),
@@ -79,6 +85,14 @@ def _series(rec: list[tuple[str, float]], tag: str) -> np.ndarray:
     return np.array([t for k, t in rec if k == tag])
 
 
+def _before(s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """For each time in ``t``, the last mark of ``s`` before it."""
+    i = np.searchsorted(s, t) - 1
+    if np.any(i < 0):
+        raise SystemExit("marks do not line up")
+    return s[i]
+
+
 def _after(s: np.ndarray, t: np.ndarray) -> np.ndarray:
     """For each time in ``t``, the first mark of ``s`` at or after it."""
     i = np.searchsorted(s, t)
@@ -105,6 +119,14 @@ def analyse(plant: list, comp: list, steps: int) -> None:
     sp1 = _after(_series(comp, "sp1"), sp0)
     answered = _after(_series(comp, "answered"), sp1)
     back = _after(ans, answered)
+    # the plant's work after its tick (other links' telemetry, truth row, work made ahead),
+    # done while the companion steps: it delays the answer's pick-up if it ends later
+    wait0 = _after(_series(plant, "wait0"), tick)
+    # the reads that brought the tick and the answer: the last poll before each was used
+    cp1 = _before(_series(comp, "cp1"), rx0)
+    cp0 = _before(_series(comp, "cp0"), cp1)
+    pl1 = _before(_series(plant, "pl1"), back)
+    pl0 = _before(_series(plant, "pl0"), pl1)
     period = np.diff(ans[lo:lo + steps + 1])
     rows = [
         ("plant: wait end -> autopilot step", ap0 - a),
@@ -113,6 +135,8 @@ def analyse(plant: list, comp: list, steps: int) -> None:
         ("plant: snapshot, events", common - phys),
         ("plant: the peer's telemetry, the tick", tick - common),
         ("hand-over: write, wake-up, read and decode", rx0 - tick),
+        ("  of it: write, wake-up, up to the read", cp0 - tick),
+        ("  of it: read, decode (MavConnection.poll)", cp1 - cp0),
         ("companion: link bookkeeping", rx1 - rx0),
         ("companion: EKF", ekf - rx1),
         ("companion: link health", health - ekf),
@@ -120,6 +144,8 @@ def analyse(plant: list, comp: list, steps: int) -> None:
         ("companion: controller, setpoint", sp1 - sp0),
         ("companion: the answer, written", answered - sp1),
         ("hand-over back: wake-up, decode, dispatch", back - answered),
+        ("  of it: wake-up, up to the read", pl0 - answered),
+        ("  of it: read, decode, dispatch (poll_links)", pl1 - pl0),
     ]
     print(f"lockstep step, paper, companion on the plant's link, {len(a)} steps of the FLY "
           f"part: period p50 {np.median(period) * 1e6:.0f} µs, mean "
@@ -127,9 +153,16 @@ def analyse(plant: list, comp: list, steps: int) -> None:
     print(f"{'segment':<46}{'p50 µs':>8}{'mean µs':>9}")
     total = 0.0
     for name, v in rows:
-        total += float(np.median(v))
+        if not name.startswith("  "):
+            total += float(np.median(v))
         print(f"{name:<46}{np.median(v) * 1e6:>8.0f}{v.mean() * 1e6:>9.0f}")
     print(f"{'sum of the medians':<46}{total * 1e6:>8.0f}")
+    after = wait0 - tick
+    late = np.maximum(wait0 - answered, 0.0)
+    print(f"{'off the chain: plant after its tick':<46}{np.median(after) * 1e6:>8.0f}"
+          f"{after.mean() * 1e6:>9.0f}")
+    print(f"  the plant still busy when the answer came: {np.mean(late > 0) * 100:.0f} % of "
+          f"steps, by p50 {np.median(late[late > 0]) * 1e6 if np.any(late > 0) else 0:.0f} µs")
 
 
 def main() -> None:
