@@ -56,6 +56,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as _common
 
+from companion.frozen import builder
 from companion.params import ConfigError
 from mavlink_bridge.signing import (
     NEW_STREAM_WINDOW,
@@ -109,6 +110,9 @@ class ReceivedMessage:
     @property
     def component_id(self) -> int:
         return self.msg.get_srcComponent()
+
+
+_received = builder(ReceivedMessage)  # every frame: without the frozen __init__'s cost
 
 
 @dataclass(slots=True)
@@ -650,7 +654,7 @@ class MavConnection:
             src = self.stats.sources[key] = SourceStats()
         src.update(header.seq)
         self.stats.messages_in[msg.get_type()] += 1
-        out.append(ReceivedMessage(msg, peer, now, bytes(buf[i:end])))
+        out.append(_received(msg, peer, now, bytes(buf[i:end])))
 
     def _admit(self, msg: MavMessage, buf: bytearray, i: int, end: int) -> bool:
         """Replay check of a signed frame (records its timestamp), then the allow-list."""

@@ -27,6 +27,10 @@ from sitl_plant.autopilot.params import ParamServer
 from sitl_plant.mav import streams, telemetry
 
 M = mavlink2
+_ID_TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
+_OFFBOARD_IDS = frozenset((M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+                           M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
+                           M.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET))
 ACCEPTED, TEMP_REJECTED, DENIED = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_TEMPORARILY_REJECTED, \
     M.MAV_RESULT_DENIED
 UNSUPPORTED, FAILED = M.MAV_RESULT_UNSUPPORTED, M.MAV_RESULT_FAILED
@@ -232,6 +236,15 @@ class AutopilotServer:
 
     def _dispatch(self, link: Link, rm: ReceivedMessage, now_s: float) -> None:
         msg = rm.msg
+        # the messages of every lockstep step first, by id (the setpoint and the answer to
+        # the tick: two per step on the chain), then the rest by name
+        mid = msg.get_msgId()
+        if mid == _ID_TIMESYNC:
+            self._timesync(link, rm, msg, now_s)
+            return
+        if mid in _OFFBOARD_IDS:
+            self._offboard(link, msg, now_s)
+            return
         mtype = msg.get_type()
         if mtype.startswith("PARAM_"):
             res = self.params.process(msg, now_s)
@@ -276,30 +289,30 @@ class AutopilotServer:
                 link.conn.send_to(M.MAVLink_ping_message(msg.time_usec, msg.seq, rm.system_id,
                                                          rm.component_id), rm.peer)
             return
-        if mtype == "TIMESYNC":
-            if msg.tc1 == 0:
-                # tc1 = 0 marks a request: an answer at t = 0 (lockstep's first step) says
-                # 1 ns, or a lockstep peer would take it for the plant's tick
-                link.conn.send_to(M.MAVLink_timesync_message(max(1, round(now_s * 1e9)),
-                                                             msg.ts1), rm.peer)
-            else:  # an answer to ours: the lockstep handshake (sitl_plant.mav.process)
-                self.timesync_replies.append((rm.system_id, rm.component_id, int(msg.ts1),
-                                              link.name))
-            return
-        if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET",
-                     "SET_ACTUATOR_CONTROL_TARGET"):
-            if self._timing is not None:
-                self._timing.row("c", now_s, msg.get_seq(), time.monotonic())
-            if self._ours(msg):
-                try:
-                    target = _offboard_target(msg, lambda: self.autopilot.telemetry(self.state))
-                    if target is not None:
-                        self.state = self.autopilot.set_offboard(self.state, target, t_s=now_s)
-                except ValueError as exc:
-                    link.stats["rejected"] += 1
-                    self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
-            return
         # HEARTBEAT and everything else: nothing to do (routing is the bridge's job).
+
+    def _timesync(self, link: Link, rm: ReceivedMessage, msg: Any, now_s: float) -> None:
+        if msg.tc1 == 0:
+            # tc1 = 0 marks a request: an answer at t = 0 (lockstep's first step) says
+            # 1 ns, or a lockstep peer would take it for the plant's tick
+            link.conn.send_to(M.MAVLink_timesync_message(max(1, round(now_s * 1e9)),
+                                                         msg.ts1), rm.peer)
+        else:  # an answer to ours: the lockstep handshake (sitl_plant.mav.process)
+            self.timesync_replies.append((rm.system_id, rm.component_id, int(msg.ts1),
+                                          link.name))
+
+    def _offboard(self, link: Link, msg: Any, now_s: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, SET_ATTITUDE_TARGET, SET_ACTUATOR_CONTROL_TARGET."""
+        if self._timing is not None:
+            self._timing.row("c", now_s, msg.get_seq(), time.monotonic())
+        if self._ours(msg):
+            try:
+                target = _offboard_target(msg, lambda: self.autopilot.telemetry(self.state))
+                if target is not None:
+                    self.state = self.autopilot.set_offboard(self.state, target, t_s=now_s)
+            except ValueError as exc:
+                link.stats["rejected"] += 1
+                self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
 
     def _send_pairs(self, link: Link, rm: ReceivedMessage, pairs: list[tuple[Any, Any]]) -> None:
         # Protocol answers go back to the transport peer the request came from.
