@@ -12,7 +12,8 @@ the plant's serial part, the hand-over to the companion, the companion's parts, 
 hand-over back; each hand-over split into the wake-up and the read that brought the frames
 (reading, pymavlink's decode, the delivery). Then the plant's work after its tick (the other
 links' telemetry, the truth row, the next step's EKF step made ahead), which overlaps the
-companion's step, and how often it was not done when the answer came. The wrappers cost
+companion's step, and how often it was not done when the answer came; and the companion's
+link monitor, which steps after its answer is out. The wrappers cost
 ~1 µs per mark; the flight itself is unchanged.
 """
 
@@ -41,9 +42,9 @@ _MARKS = {
     "companion": [("mavlink_bridge.connection", "MavConnection.poll", "cp0", "cp1"),
                   ("companion.process", "Companion._receive", "rx0", "rx1"),
                   ("companion.process", "Companion._estimate", None, "ekf"),
-                  ("companion.process", "Companion._link_health", None, "health"),
+                  ("companion.process", "Companion._link_health", "h0", "h1"),
                   ("companion.process", "Companion._setpoint", "sp0", "sp1"),
-                  ("companion.process", "Companion._write_log", "answered", None)],
+                  ("companion.process", "Companion._after_command", "answered", None)],
 }
 
 
@@ -114,8 +115,7 @@ def analyse(plant: list, comp: list, steps: int) -> None:
     rx0 = _after(_series(comp, "rx0"), tick)
     rx1 = _after(_series(comp, "rx1"), rx0)
     ekf = _after(_series(comp, "ekf"), rx1)
-    health = _after(_series(comp, "health"), ekf)
-    sp0 = _after(_series(comp, "sp0"), health)
+    sp0 = _after(_series(comp, "sp0"), ekf)
     sp1 = _after(_series(comp, "sp1"), sp0)
     answered = _after(_series(comp, "answered"), sp1)
     back = _after(ans, answered)
@@ -139,8 +139,7 @@ def analyse(plant: list, comp: list, steps: int) -> None:
         ("  of it: read, decode (MavConnection.poll)", cp1 - cp0),
         ("companion: link bookkeeping", rx1 - rx0),
         ("companion: EKF", ekf - rx1),
-        ("companion: link health", health - ekf),
-        ("companion: offboard machine, inputs", sp0 - health),
+        ("companion: offboard machine, inputs", sp0 - ekf),
         ("companion: controller, setpoint", sp1 - sp0),
         ("companion: the answer, written", answered - sp1),
         ("hand-over back: wake-up, decode, dispatch", back - answered),
@@ -157,10 +156,15 @@ def analyse(plant: list, comp: list, steps: int) -> None:
             total += float(np.median(v))
         print(f"{name:<46}{np.median(v) * 1e6:>8.0f}{v.mean() * 1e6:>9.0f}")
     print(f"{'sum of the medians':<46}{total * 1e6:>8.0f}")
+    h0 = _after(_series(comp, "h0"), answered)  # the link monitor: after the answer
+    h1 = _after(_series(comp, "h1"), h0)
+    health = h1 - h0
     after = wait0 - tick
     late = np.maximum(wait0 - answered, 0.0)
     print(f"{'off the chain: plant after its tick':<46}{np.median(after) * 1e6:>8.0f}"
           f"{after.mean() * 1e6:>9.0f}")
+    print(f"{'off the chain: companion link monitor':<46}{np.median(health) * 1e6:>8.0f}"
+          f"{health.mean() * 1e6:>9.0f}")
     print(f"  the plant still busy when the answer came: {np.mean(late > 0) * 100:.0f} % of "
           f"steps, by p50 {np.median(late[late > 0]) * 1e6 if np.any(late > 0) else 0:.0f} µs")
 

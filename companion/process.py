@@ -202,6 +202,11 @@ class Companion:
         self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
         self._lockstep = False
         self._streams_were_ready = False  # the link monitor counts samples from then on
+        # The link monitor steps after the step's command is out (off the input-to-command
+        # path); its verdict counts from the next step. In lockstep what it sends (a TIMESYNC
+        # request) waits for the next step's datagram, so the run stays deterministic.
+        self._degraded: str | None = None
+        self._next_sends: list = []
         self.link = CompanionLink(
             companion_connection(transport, clock=clock or self._clock, signing=signing,
                                  allow_sources=allow_sources, log=self._log), log=self._log,
@@ -283,10 +288,17 @@ class Companion:
 
     def step(self, now_s: float, received: Sequence[ReceivedMessage] | None = None) -> None:
         """One control step at ``now_s`` (companion clock, s): receive (``received``: messages
-        already read from the connection, else read here), estimate, decide, send."""
+        already read from the connection, else read here), estimate, decide, send; then
+        the link monitor and the flight-log row."""
         u = self._receive(now_s, received)
         self._control(u, now_s)
+        self._after_command(u, now_s)
         self._write_log()
+
+    def _after_command(self, u: LinkUpdate, now_s: float) -> None:
+        """What is not on the path from the samples to the command: the link monitor's step
+        on this step's arrivals (its verdict is the next step's ``link_degraded``)."""
+        self._degraded = self._link_health(u, now_s)
 
     def _receive(self, now_s: float, received: Sequence[ReceivedMessage] | None) -> LinkUpdate:
         if self._started_s != self._started_s:
@@ -319,8 +331,12 @@ class Companion:
 
     def _control(self, u: LinkUpdate, now_s: float) -> None:
         link = self.link
+        if self._next_sends:  # (lockstep: the link monitor's, from the last step)
+            for m in self._next_sends:
+                link.send(m)
+            self._next_sends.clear()
         self._estimate(u.samples, now_s)
-        degraded = self._link_health(u, now_s)
+        degraded = self._degraded
         if self.machine is None:
             if self.fatal is not None:
                 return
@@ -398,7 +414,11 @@ class Companion:
         self._timesync_answers.clear()
         st = self.health_state
         if out.timesync_request_ns is not None:
-            self.link.send(M.MAVLink_timesync_message(0, out.timesync_request_ns))
+            req = M.MAVLink_timesync_message(0, out.timesync_request_ns)
+            if self._lockstep:
+                self._next_sends.append(req)
+            else:
+                self.link.send(req)
         if out.became_degraded:
             self._log(f"companion: link degraded ({st.reason}) after {st.rtt_measured} "
                       f"round trips, last {st.rtt_s * 1e3:.1f} ms")
@@ -704,6 +724,7 @@ class Companion:
         next_free = -math.inf
         next_hello = -math.inf
         dt = self.config.dt_s
+        stepped: LinkUpdate | None = None  # this tick's arrivals, once stepped on
         while not self.finished:
             if last_tick is None and wall() >= next_hello:
                 # a router's udpin endpoint learns us only when we speak first
@@ -740,7 +761,8 @@ class Companion:
                             # depending on start-up timing, so it is not heard at all
                             buf = []
                         self._tick_s = max(t, self._tick_s)
-                        self._control(self._receive(self._tick_s, buf), self._tick_s)
+                        stepped = self._receive(self._tick_s, buf)
+                        self._control(stepped, self._tick_s)
                         buf = []
                         if last_tick is None:
                             first_tick = t
@@ -756,7 +778,10 @@ class Companion:
                             max(1, round(self._tick_s * 1e9)), ts1))
                 finally:
                     conn.flush()
-                self._write_log()  # the plant steps meanwhile
+                if stepped is not None:  # the plant steps meanwhile
+                    self._after_command(stepped, self._tick_s)
+                    stepped = None
+                self._write_log()
                 last_wall = now_w
             elif last_tick is not None and now_w - last_wall > stall_s:
                 now = last_tick + (now_w - last_wall)
