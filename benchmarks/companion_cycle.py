@@ -5,9 +5,11 @@
 
 A ``sitl-plant`` process object and a ``Companion`` on an in-memory MAVLink link (both real:
 pymavlink frames, the plant's autopilot, streams and lockstep order), stepped alternately as
-``tests/test_companion_process.py`` does. Timed: ``Companion.step`` only (decode what the
-plant sent, EKF, offboard machine, NDOB + allocation, encode and send), in the FLY part of
-the helix, with the start-up heap frozen as the processes do. No sockets, no other process
+``tests/test_companion_process.py`` does. Timed, in the FLY part of the helix, with the
+start-up heap frozen as the processes do: the cycle to the command (the floor's "decode,
+EKF, control, encode": decode what the plant sent, EKF, offboard machine, NDOB +
+allocation, encode and send), and the whole ``Companion.step``, which adds what comes after
+the command is out (the link monitor, the flight-log row). No sockets, no other process
 between cycles: the figure is the cycle's own cost; benchmarks/realtime_loop.py measures it
 inside the three-process loop, where the caches go cold between cycles.
 """
@@ -81,21 +83,31 @@ def main() -> None:
         gc.collect()
         gc.freeze()
         cycle = np.empty(args.steps)
+        whole = np.empty(args.steps)
+        pc = time.perf_counter
         for i in range(args.steps):
             pair.plant_step()
-            t0 = time.perf_counter()
-            comp.step(pair.now())
-            cycle[i] = time.perf_counter() - t0
+            now = pair.now()
+            # Companion.step's parts, timed apart (the command is sent inside _control)
+            t0 = pc()
+            u = comp._receive(now, None)
+            comp._control(u, now)
+            t1 = pc()
+            comp._after_command(u, now)
+            comp._write_log()
+            whole[i] = pc() - t0
+            cycle[i] = t1 - t0
         if comp.phase is not Phase.FLY:
             raise SystemExit(f"left FLY: {comp.phase}")
     finally:
         pair.close()
-    us = cycle * 1e6
     streams = "all onboard streams" if args.all_streams else "unread streams stopped"
-    print(f"companion cycle ({args.mode}, NDOB, FLY, {streams}, {args.steps} steps, warm, "
-          "one process): "
-          f"p50 {np.percentile(us, 50):.0f} µs, p99 {np.percentile(us, 99):.0f} µs, "
-          f"max {us.max():.0f} µs")
+    for what, v in (("to the command", cycle), ("whole step", whole)):
+        us = v * 1e6
+        print(f"companion cycle, {what} ({args.mode}, NDOB, FLY, {streams}, {args.steps} "
+              "steps, warm, one process): "
+              f"p50 {np.percentile(us, 50):.0f} µs, p99 {np.percentile(us, 99):.0f} µs, "
+              f"max {us.max():.0f} µs")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from pymavlink.dialects.v20 import common as M
 from mavlink_bridge.connection import MavConnection
 from mavlink_bridge.transport import MemoryTransport
 from sitl_plant.autopilot.geo import GeoPoint
+from sitl_plant.mav import streams
 from sitl_plant.mav.process import PX4_HOME, LinkSpec, PlantProcess
 
 NAN = float("nan")
@@ -282,13 +283,16 @@ def test_lockstep_tick_goes_out_with_the_peers_telemetry_before_the_gcs_is_serve
 
 def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
     """The server's snapshot builds the autopilot's whole Telemetry only when a message
-    needs more than the kinematic fields: every stream message is the same as from the
-    whole Telemetry, before the estimate exists, on the ground and in flight."""
+    needs more than the kinematic and geodetic fields: every stream message is the same as
+    from the whole Telemetry, before the estimate exists, on the ground and in flight, and
+    the 250 and 50 Hz streams build no whole Telemetry."""
     from sitl_plant.mav import telemetry
     from sitl_plant.mav.telemetry import _BUILDERS, Snapshot
 
     r = Rig()
     mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    light = {streams.ATTITUDE, streams.HIGHRES_IMU, streams.LOCAL_POSITION_NED,
+             streams.GLOBAL_POSITION_INT, streams.ATTITUDE_QUATERNION, streams.GPS_RAW_INT}
     try:
         checked = 0
         for step in range(3):
@@ -301,6 +305,15 @@ def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
                 if a is not None:
                     assert a.pack(mav) == b.pack(mav), a.get_type()
                     checked += 1
+                # each message from a fresh snapshot too (the lazy fields made on their own,
+                # not read from a Telemetry an earlier message built)
+                fresh = srv.snapshot()
+                c = telemetry.build(mid, fresh)
+                assert (c is None) == (b is None), mid
+                if c is not None:
+                    assert c.pack(mav) == b.pack(mav), c.get_type()
+                if mid in light:  # the 250 and 50 Hz streams: no whole Telemetry built
+                    assert fresh._tel is None, mid
             if step == 0:
                 r.run(1.0)
                 r.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0)

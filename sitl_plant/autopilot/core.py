@@ -1933,6 +1933,16 @@ class Autopilot:
                 np.array(est.euler_rad), np.array(est.omega_frd_rad_s),
                 self._proj.ref.alt_amsl_m - float(est.pos_ned_m[2]))
 
+    def geodetic_telemetry(self, state: AutopilotState) -> tuple[GeoPoint, float, np.ndarray]:
+        """(position, relative_alt_m, q_wxyz) of :meth:`telemetry` (the same values), without
+        the rest (GLOBAL_POSITION_INT, GPS_RAW_INT and ATTITUDE_QUATERNION need no more)."""
+        est = state.estimate
+        if est is None:
+            return state.home, state.home_ned_m[2] - 0.0, np.array([1.0, 0.0, 0.0, 0.0])
+        p = np.array(est.pos_ned_m)
+        return (self._proj.to_geo(p), state.home_ned_m[2] - float(p[2]),
+                euler_to_quat(np.array(est.euler_rad)))
+
     def telemetry(self, state: AutopilotState) -> Telemetry:
         """Snapshot of what a PX4 reports (estimate-based), at the state's time."""
         t = state.time_s if state.time_s == state.time_s else state.boot_time_s

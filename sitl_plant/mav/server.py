@@ -209,7 +209,8 @@ class AutopilotServer:
     def snapshot(self) -> telemetry.Snapshot:
         ap, st = self.autopilot, self.state
         return telemetry.Snapshot.lazy(lambda: ap.telemetry(st), self.imu,
-                                       ap.kinematic_telemetry(st))
+                                       ap.kinematic_telemetry(st),
+                                       lambda: ap.geodetic_telemetry(st))
 
     # ------------------------------------------------------------------ incoming
     def poll_links(self, now_s: float, ready: Collection[int] | None = None) -> None:

@@ -54,14 +54,17 @@ class Snapshot:
 
     :meth:`lazy` builds the Telemetry on first use of a field other than ``time_boot_s``,
     ``pos_ned_m``, ``vel_ned_m_s``, ``euler_rad``, ``omega_frd_rad_s`` and ``alt_amsl_m``
-    (given at once): most control steps publish only ATTITUDE, HIGHRES_IMU and
-    LOCAL_POSITION_NED, and the whole Telemetry costs ~40 µs."""
+    (given at once) and ``position``, ``relative_alt_m`` and ``q_wxyz`` (made on first use,
+    without the rest): most control steps publish only ATTITUDE, HIGHRES_IMU and
+    LOCAL_POSITION_NED, every fifth one GLOBAL_POSITION_INT and ATTITUDE_QUATERNION too (the
+    50 Hz streams), and the whole Telemetry costs ~40 µs."""
 
-    __slots__ = ("_tel", "_make", "imu", "time_boot_s", "pos_ned_m", "vel_ned_m_s",
-                 "euler_rad", "omega_frd_rad_s", "alt_amsl_m")
+    __slots__ = ("_tel", "_make", "_geo", "_make_geo", "imu", "time_boot_s", "pos_ned_m",
+                 "vel_ned_m_s", "euler_rad", "omega_frd_rad_s", "alt_amsl_m")
 
     def __init__(self, tel: Any, imu: ImuSample | None) -> None:
         self._tel, self._make, self.imu = tel, None, imu
+        self._geo, self._make_geo = (tel.position, tel.relative_alt_m, tel.q_wxyz), None
         self.time_boot_s, self.pos_ned_m, self.vel_ned_m_s = (tel.time_boot_s, tel.pos_ned_m,
                                                               tel.vel_ned_m_s)
         self.euler_rad, self.omega_frd_rad_s = tel.euler_rad, tel.omega_frd_rad_s
@@ -69,15 +72,42 @@ class Snapshot:
 
     @classmethod
     def lazy(cls, make: Callable[[], Any], imu: ImuSample | None,
-             kinematics: tuple[float, Any, Any, Any, Any, float]) -> Snapshot:
+             kinematics: tuple[float, Any, Any, Any, Any, float],
+             geodetic: Callable[[], tuple[Any, float, Any]] | None = None) -> Snapshot:
         """``make()`` builds the Telemetry when a field needs it; ``kinematics``: its
         (time_boot_s, pos_ned_m, vel_ned_m_s, euler_rad, omega_frd_rad_s,
-        position.alt_amsl_m), the same values."""
+        position.alt_amsl_m), the same values; ``geodetic()`` its (position, relative_alt_m,
+        q_wxyz), the same values (None: taken from the whole Telemetry)."""
         snap = cls.__new__(cls)
         snap._tel, snap._make, snap.imu = None, make, imu
+        snap._geo, snap._make_geo = None, geodetic
         (snap.time_boot_s, snap.pos_ned_m, snap.vel_ned_m_s, snap.euler_rad,
          snap.omega_frd_rad_s, snap.alt_amsl_m) = kinematics
         return snap
+
+    def _geodetic(self) -> tuple[Any, float, Any]:
+        g = self._geo
+        if g is None:
+            tel, make = self._tel, self._make_geo
+            if tel is not None or make is None:
+                tel = self.tel
+                g = (tel.position, tel.relative_alt_m, tel.q_wxyz)
+            else:
+                g = make()
+            self._geo = g
+        return g
+
+    @property
+    def position(self) -> Any:
+        return self._geodetic()[0]
+
+    @property
+    def relative_alt_m(self) -> float:
+        return self._geodetic()[1]
+
+    @property
+    def q_wxyz(self) -> Any:
+        return self._geodetic()[2]
 
     @property
     def tel(self) -> Any:
