@@ -44,3 +44,30 @@ def test_no_burst_after_a_pause():
     sch = s.StreamSchedule("normal")
     assert s.ATTITUDE in sch.due(0.0)
     assert sch.due(10.0).count(s.ATTITUDE) == 1  # one message, not 150 queued ones
+
+
+def test_a_phase_starts_the_default_streams_later_and_keeps_their_rates():
+    """The API link's schedule (phase 8 ms) and the GCS link's: the same rates, but their
+    50 Hz streams never fall on the same 4 ms control step; a stream set by
+    SET_MESSAGE_INTERVAL starts when it is set, whatever the phase."""
+    from sitl_plant.mav.process import API_STREAM_PHASE_S, DEFAULT_LINKS
+
+    assert DEFAULT_LINKS[1].name == "api" and DEFAULT_LINKS[1].phase_s == API_STREAM_PHASE_S
+    gcs = s.StreamSchedule("normal", sitl_extras=True)
+    api = s.StreamSchedule("onboard", phase_s=API_STREAM_PHASE_S)
+    steps_gcs, steps_api = set(), set()
+    for k in range(500):  # 2 s of 4 ms control steps
+        if s.GLOBAL_POSITION_INT in gcs.due(k * 0.004):
+            steps_gcs.add(k)
+        if s.GLOBAL_POSITION_INT in api.due(k * 0.004):
+            steps_api.add(k)
+    assert len(steps_gcs) == len(steps_api) == 100  # 50 Hz each
+    assert min(steps_gcs) == 0 and min(steps_api) == 2  # 8 ms later
+    assert not steps_gcs & steps_api
+    late = s.StreamSchedule("onboard", phase_s=0.5)
+    assert late.due(0.0) == [] and s.HEARTBEAT in late.due(0.5)
+    late.set_interval(s.ATTITUDE, 4000, 0.6)
+    assert s.ATTITUDE in late.due(0.6)
+    for bad in (-0.001, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="phase"):
+            s.StreamSchedule("normal", phase_s=bad)

@@ -102,13 +102,20 @@ class LinkSpec:
     url: str
     mode: str  # "normal" | "onboard" (PX4 MAVLink instance modes)
     sitl_extras: bool = False
+    phase_s: float = 0.0  # the default streams' start (streams.StreamSchedule)
 
+
+# The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
+# step): their 50 Hz streams (GLOBAL_POSITION_INT on both, ATTITUDE and LOCAL_POSITION_NED on
+# the GCS link, ATTITUDE_QUATERNION and HIGHRES_IMU on the API link) then fall on different
+# 4 ms control steps instead of all on every fifth.
+API_STREAM_PHASE_S = 0.008
 
 # PX4 SITL's instances: GCS (normal, → 14550), API/offboard (onboard, → 14540, where MAVSDK
 # listens), payload/companion (onboard, → 14030).
 DEFAULT_LINKS = (
     LinkSpec("gcs", "udpout://127.0.0.1:14550", "normal", True),
-    LinkSpec("api", "udpout://127.0.0.1:14540", "onboard"),
+    LinkSpec("api", "udpout://127.0.0.1:14540", "onboard", phase_s=API_STREAM_PHASE_S),
     LinkSpec("onboard", "udpout://127.0.0.1:14030", "onboard"),
 )
 
@@ -171,8 +178,8 @@ class PlantProcess:
                 conn = MavConnection(transport, system_id=system_id, component_id=1,
                                      clock=lambda: self.sim.time_s, signing=signing,
                                      allow_sources=allow_sources, log=self.log)
-                opened.append(Link(spec.name, conn, streams.StreamSchedule(spec.mode,
-                                                                           spec.sitl_extras)))
+                opened.append(Link(spec.name, conn, streams.StreamSchedule(
+                    spec.mode, spec.sitl_extras, spec.phase_s)))
         except BaseException:
             for link in opened:
                 link.conn.transport.close()
@@ -458,7 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     links = [LinkSpec(f"gcs{i}", url, "normal", True)
              for i, url in enumerate(args.gcs or [DEFAULT_LINKS[0].url])]
-    links += [LinkSpec("api", args.api, "onboard"), LinkSpec("onboard", args.onboard, "onboard")]
+    links += [LinkSpec("api", args.api, "onboard", phase_s=API_STREAM_PHASE_S),
+              LinkSpec("onboard", args.onboard, "onboard")]
     try:
         if args.lockstep_peer is not None and not args.lockstep:
             raise ConfigError("--lockstep-peer needs --lockstep")

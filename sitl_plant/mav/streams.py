@@ -44,10 +44,16 @@ MAX_RATE_HZ = 1000.0
 @dataclass
 class StreamSchedule:
     """Per-link schedule: message id → interval (s) and next due time. Mutable, owned by one
-    link of the plant process."""
+    link of the plant process.
+
+    ``phase_s`` (s, ≥ 0): the default streams start that long after the first :meth:`due`
+    call. PX4 runs each MAVLink instance in its own thread, so two instances' streams are
+    not in step; a phase keeps two links' streams of one rate off the same control step
+    (a stream set by :meth:`set_interval` starts when it is set, as before)."""
 
     mode: str
     sitl_extras: bool = False
+    phase_s: float = 0.0
     _interval_s: dict[int, float] = field(default_factory=dict)
     _next_s: dict[int, float] = field(default_factory=dict)
     _earliest_s: float = -math.inf  # no message is due before this (due()'s fast path)
@@ -56,6 +62,8 @@ class StreamSchedule:
         if self.mode not in DEFAULT_RATES_HZ:
             raise ValueError(f"stream mode {self.mode!r}: must be one of "
                              f"{sorted(DEFAULT_RATES_HZ)}")
+        if not (isinstance(self.phase_s, int | float) and 0.0 <= self.phase_s < math.inf):
+            raise ValueError(f"stream phase {self.phase_s!r}: must be a finite number >= 0 s")
         for mid in self.defaults():
             self._interval_s[mid] = 1.0 / self.defaults()[mid]
 
@@ -104,7 +112,9 @@ class StreamSchedule:
         earliest = math.inf
         next_s = self._next_s
         for mid, iv in self._interval_s.items():
-            nxt = next_s.get(mid, now_s)
+            nxt = next_s.get(mid)
+            if nxt is None:  # (a default stream's first call)
+                nxt = next_s[mid] = now_s + self.phase_s
             if now_s + 1e-9 >= nxt:
                 out.append(mid)
                 nxt += iv
