@@ -594,6 +594,7 @@ class _Work:
 
 # AutopilotState(...) without the frozen __init__'s ~6 µs (companion/frozen.py): twice a step
 _build_state = builder(AutopilotState)
+_actuator_command = builder(ActuatorCommand)  # every control step (the motor path)
 
 
 def _generate_copiers() -> tuple[Any, Any]:
@@ -1558,9 +1559,15 @@ class Autopilot:
         elif kind == CTL_IDLE:
             cmd = self._idle_cmd
         elif kind == CTL_MOTOR:
-            c = np.asarray(w.req_omega)
-            omega = self._wmin + c * (self._wmax - self._wmin)
-            cmd = ActuatorCommand(omega, self._alloc.wrench_of(omega))
+            # every control step of a motor-mode flight: the speeds on Python floats (the same
+            # IEEE operations as wmin + c·span on arrays), one array for the command
+            wmin, span = self._wmin, self._wmax - self._wmin
+            om = [wmin + x * span for x in w.req_omega]
+            omega = np.array(om)
+            cmd = _actuator_command(omega, self._alloc.wrench_of(omega))
+            w.thrust_cmd_n = cmd.wrench.thrust_n
+            w.rotor_cmd_rad_s = tuple(om)
+            return cmd
         else:
             assert est is not None
             try:
