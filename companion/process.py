@@ -323,8 +323,12 @@ class Companion:
             elif mid == _ID_TIMESYNC and msg.tc1 != 0 and _source(msg) == link.target:
                 self._timesync_answers.append(int(msg.ts1))  # an answer to our request
             elif mid == _ID_GPS_GLOBAL_ORIGIN and _source(msg) == link.target:
-                self._origin = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7,
-                                        msg.altitude * 1e-3)
+                try:
+                    self._origin = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7,
+                                            msg.altitude * 1e-3)
+                except ValueError as exc:  # e.g. latitude 200°: refused, the origin kept
+                    link.stats.rejected["gps origin: invalid"] += 1
+                    self._log(f"companion: GPS_GLOBAL_ORIGIN refused: {exc}")
             elif mid == _ID_EXTENDED_SYS_STATE and _source(msg) == link.target:
                 self._landed_state = int(msg.landed_state)
         return u
@@ -876,6 +880,18 @@ def link_health_from_args(args: argparse.Namespace) -> LinkHealthParams | None:
 
 #: abort reasons after which ``--reconnect`` starts again: the autopilot went away
 RECONNECT_REASONS = frozenset({"heartbeat lost", "no estimate after 30 s"})
+#: ... and any abort while nothing had come from the autopilot for this long (s), after it
+#: had spoken: a dead autopilot's samples stop first, so the handback to Hold they cause can
+#: give up for want of an ACK ("mode hold: no ACK after 5") at the moment the heartbeat
+#: times out (both ~3 s after), and either abort is the autopilot's going away
+AUTOPILOT_GONE_S = 1.0
+
+
+def should_reconnect(phase: Phase, reason: str, silent_s: float) -> bool:
+    """``--reconnect``: start a new session after this end (``silent_s``: how long nothing
+    had come from the autopilot then, :meth:`CompanionLink.silent_s`)?"""
+    return phase is Phase.ABORTED and (
+        reason in RECONNECT_REASONS or AUTOPILOT_GONE_S <= silent_s < math.inf)
 
 
 def _session_log(path: Path | None, session: int) -> Path | None:
@@ -957,12 +973,14 @@ def main(argv: list[str] | None = None) -> int:
                 phase = comp.run_lockstep(stop=lambda: flag["stop"])
             else:
                 phase = comp.run(stop=lambda: flag["stop"])
+            silent = comp.link.silent_s(comp._clock())
             comp.close()
-            if not (args.reconnect and not flag["stop"] and phase is Phase.ABORTED
-                    and _reason(comp) in RECONNECT_REASONS):
+            if not (args.reconnect and not flag["stop"]
+                    and should_reconnect(phase, _reason(comp), silent)):
                 break
-            comp._log(f"companion: {phase.value} ({_reason(comp)}): --reconnect, waiting "
-                      "for the autopilot again")
+            comp._log(f"companion: {phase.value} ({_reason(comp)}; nothing from the "
+                      f"autopilot for {silent:.1f} s): --reconnect, waiting for the "
+                      "autopilot again")
             if sec.signing is not None or sec.allow_sources is not None:
                 comp._log(security_counters("companion", comp.link.conn.stats))
             session += 1

@@ -244,3 +244,34 @@ def test_motor_mode_takes_over_a_vehicle_already_in_the_air():
         assert err.max() < 0.3
     finally:
         ls.close()
+
+
+def test_reconnect_follows_an_autopilot_that_went_away_whatever_the_abort_says() -> None:
+    """The plant stops dead in OFFBOARD (nothing more from it): the companion aborts (the
+    handback its lost samples cause finds no one to ACK it, or the heartbeat times out, at
+    about the same time); for --reconnect either is the autopilot's going away. A live
+    autopilot refusing a command, or one never heard, is not."""
+    from companion.process import AUTOPILOT_GONE_S, should_reconnect
+
+    ls = Lockstep(CompanionConfig(mode="attitude", controller="ndob", duration_s=None))
+    try:
+        ls.run_until(lambda: ls.comp.phase is Phase.FLY, 30.0)
+        for _ in range(round(10.0 / DT)):  # the plant is dead: only the companion steps
+            ls.k += 1
+            ls.comp.step(ls.now())
+            if ls.comp.phase.terminal:
+                break
+        assert ls.comp.phase is Phase.ABORTED, ls.logs[-5:]
+        # in attitude mode the handback gives up first, at 2.99 s (the old rule, the abort
+        # reason alone, did not start again then)
+        assert ls.comp.state.reason == "mode hold: no ACK after 5", ls.comp.state.reason
+        silent = ls.comp.link.silent_s(ls.now())
+        assert 2.5 <= silent <= 3.5, silent  # (the heartbeat timeout is 3 s)
+        assert should_reconnect(ls.comp.phase, ls.comp.state.reason, silent)
+    finally:
+        ls.close()
+    assert should_reconnect(Phase.ABORTED, "mode hold: no ACK after 5", AUTOPILOT_GONE_S)
+    assert not should_reconnect(Phase.ABORTED, "mode hold: no ACK after 5", 0.004)  # alive
+    assert not should_reconnect(Phase.ABORTED, "autopilot is not PX4", float("inf"))
+    assert should_reconnect(Phase.ABORTED, "heartbeat lost", 3.0)
+    assert not should_reconnect(Phase.DONE, "", 5.0)

@@ -209,7 +209,9 @@ def test_plant_restarted_under_a_reconnecting_companion(tmp_path):
         plant.wait()
         killed = time.monotonic()
         log = _wait_for(tmp_path / "c.log", "--reconnect, waiting", comp, 15)
-        assert "heartbeat lost" in log
+        # the heartbeat's timeout, or the handback its lost samples caused, giving up for
+        # want of an ACK at the same moment (~3 s): either way the autopilot went away
+        assert "heartbeat lost" in log or "nothing from the autopilot for" in log
         took = time.monotonic() - killed
         assert 2.5 <= took <= 6.0, took
         time.sleep(1.0)

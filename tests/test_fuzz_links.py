@@ -371,6 +371,30 @@ def test_sample_decoder_rejects_non_finite_and_absurd(msg):
             assert np.all(np.abs(v) <= 16 * 9.81 + 1e-6) or name == "pos_ned_m"
 
 
+def test_companion_refuses_an_impossible_gps_global_origin():
+    """GPS_GLOBAL_ORIGIN from the autopilot's ids with a latitude of ±200° (an int32 in degE7
+    allows ±214°): refused and counted, the origin the companion had kept, no exception
+    (the hypothesis campaign found this one: it raised out of Companion.step)."""
+    r = CompanionRig()
+    try:
+        r.tick(5)
+        r.plant_side.send(pack(M.MAVLink_gps_global_origin_message(
+            473977420, 85455940, 488000, 0), *PLANT))
+        r.tick(1)
+        good = r.comp._origin
+        assert good is not None and abs(good.lat_deg - 47.397742) < 1e-9
+        for lat_e7 in (2_000_000_000, -2_000_000_000):
+            r.plant_side.send(pack(M.MAVLink_gps_global_origin_message(
+                lat_e7, 85455940, 488000, 0), *PLANT))
+            r.tick(1)
+        TALLY.inputs["companion"] += 3
+        assert r.comp._origin is good
+        assert r.comp.link.stats.rejected["gps origin: invalid"] == 2
+        assert sum("GPS_GLOBAL_ORIGIN refused" in line for line in r.logs) == 2
+    finally:
+        r.close()
+
+
 def test_companion_param_value_nan_for_mpc_thr_hover():
     """A spoofed PARAM_VALUE MPC_THR_HOVER = NaN / ±Inf from the autopilot's ids before the
     real one: the link refuses it, the companion keeps stepping and flies."""

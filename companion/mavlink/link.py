@@ -521,6 +521,10 @@ class CompanionLink:
     def param_value(self, name: str) -> float | int | None:
         return None if self._params is None else self._params.value(name)
 
+    def silent_s(self, now_s: float) -> float:
+        """How long (s) nothing has come from the autopilot; inf if nothing ever came."""
+        return now_s - self._heard_s
+
     def heartbeat_fresh(self, now_s: float) -> bool:
         """The autopilot is alive: its heartbeat was heard, and it (any message from it) was
         heard within ``heartbeat_timeout_s`` — a lossy link that drops three 1 Hz heartbeats
