@@ -296,7 +296,10 @@ def test_mavsdk_takeoff_mission_rtl(plant):
             start = await d.telemetry.position()
             assert ned_of(home.latitude_deg, home.longitude_deg, start.latitude_deg,
                           start.longitude_deg) == pytest.approx((0.0, 0.0), abs=0.5)
-            assert await d.telemetry.landed_state() == LandedState.ON_GROUND
+            # MAVSDK's value is its last EXTENDED_SYS_STATE: UNKNOWN until the first has come
+            # (seen once in a fresh clone's run, right after the position), so wait for it
+            await wait_for(d.telemetry.landed_state, lambda st: st == LandedState.ON_GROUND,
+                           plant.wall_s(2.0) + 2.0, "landed state ON_GROUND before take-off")
 
             takeoff_alt_m = await arm_and_take_off(d, plant)
             assert takeoff_alt_m == pytest.approx(await d.action.get_takeoff_altitude())
