@@ -1565,9 +1565,6 @@ class Autopilot:
             om = [wmin + x * span for x in w.req_omega]
             omega = np.array(om)
             cmd = _actuator_command(omega, self._alloc.wrench_of(omega))
-            w.thrust_cmd_n = cmd.wrench.thrust_n
-            w.rotor_cmd_rad_s = tuple(om)
-            return cmd
         else:
             assert est is not None
             try:
@@ -1944,7 +1941,7 @@ class Autopilot:
         """(position, relative_alt_m, q_wxyz) of :meth:`telemetry` (the same values), without
         the rest (GLOBAL_POSITION_INT, GPS_RAW_INT and ATTITUDE_QUATERNION need no more)."""
         est = state.estimate
-        if est is None:
+        if est is None:  # (before the estimate: home, at its height, level)
             return state.home, state.home_ned_m[2] - 0.0, np.array([1.0, 0.0, 0.0, 0.0])
         p = np.array(est.pos_ned_m)
         return (self._proj.to_geo(p), state.home_ned_m[2] - float(p[2]),
@@ -1959,10 +1956,9 @@ class Autopilot:
             v = np.array(est.vel_ned_m_s)
             eul = np.array(est.euler_rad)
             om = np.array(est.omega_frd_rad_s)
-            q = euler_to_quat(eul)
         else:
             p, v, eul, om = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
-            q = np.array([1.0, 0.0, 0.0, 0.0])
+        position, relative_alt_m, q = self.geodetic_telemetry(state)
         fails = self.prearm_failures(state, t)
         att_ok = self._att_ok(state, t)
         imu_ok = self._imu_ok(state, t)
@@ -1991,8 +1987,7 @@ class Autopilot:
             time_boot_s=t - state.boot_time_s,
             estimate_valid=est is not None,
             pos_ned_m=p, vel_ned_m_s=v, euler_rad=eul, q_wxyz=q, omega_frd_rad_s=om,
-            position=self._proj.to_geo(p) if est is not None else state.home,
-            relative_alt_m=state.home_ned_m[2] - float(p[2]),
+            position=position, relative_alt_m=relative_alt_m,
             home=state.home, home_ned_m=np.array(state.home_ned_m), home_valid=state.home_set,
             armed=state.armed, mode=state.mode, custom_mode=state.mode.custom_mode,
             base_mode=base, system_status=status, landed_state=state.landed_state,
