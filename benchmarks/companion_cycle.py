@@ -12,18 +12,30 @@ allocation, encode and send), and the whole ``Companion.step``, which adds what 
 the command is out (the link monitor, the flight-log row). No sockets, no other process
 between cycles: the figure is the cycle's own cost; benchmarks/realtime_loop.py measures it
 inside the three-process loop, where the caches go cold between cycles.
+
+``--alone``: the companion with no plant in the process, as on a companion computer. A first
+flight records, step by step, the datagrams the plant sent; a fresh ``Companion`` (the same
+configuration and clock, so it asks the same things at the same steps) is then fed them and
+timed. ``--wait-us W``: each cycle starts W µs after the last one ended, waiting in
+``select`` (``--wait sleep``, as the 250 Hz loop waits for its sample) or in a loop on the
+clock (``--wait spin``: no system call, the CPU never idle); ``--cpu-latency`` holds the CPU
+latency request the real-time and lockstep processes hold.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import select
+import socket
 import time
+from collections import defaultdict
 
 import numpy as np
 
 from companion.mavlink.offboard import Phase
 from companion.process import Companion, CompanionConfig
+from mavlink_bridge.sched import hold_cpu_latency
 from mavlink_bridge.transport import MemoryTransport
 from sitl_plant.autopilot.geo import GeoPoint
 from sitl_plant.mav.process import PX4_HOME, LinkSpec, PlantProcess
@@ -67,6 +79,58 @@ class CyclePair:
         self.proc.close()
 
 
+class Replay:
+    """What the plant of a :class:`CyclePair` flight sent its companion, step by step, fed to
+    a fresh ``Companion`` (configured as the pair's) with no plant in the process."""
+
+    def __init__(self, mode: str, steps_after_fly: int, *, stop_unread_streams: bool) -> None:
+        pair = CyclePair(mode, stop_unread_streams=stop_unread_streams)
+        sent: dict[int, list[bytes]] = defaultdict(list)
+        plant_end = pair.proc.server.links[0].conn.transport
+        send_to = plant_end.send_to
+
+        def recording(data: bytes, peer: object) -> None:
+            sent[pair.k].append(bytes(data))
+            send_to(data, peer)  # type: ignore[arg-type]
+        plant_end.send_to = recording  # type: ignore[method-assign]
+        try:
+            pair.fly()
+            self.k_fly = pair.k
+            for _ in range(steps_after_fly + 1):
+                pair.plant_step()
+                pair.comp.step(pair.now())
+        finally:
+            pair.close()
+        self.sent = dict(sent)
+        self.k = 0
+        self._feed, b = MemoryTransport.pair(clock=self.now)
+        self.comp = Companion(b, CompanionConfig(mode=mode, controller="ndob", duration_s=None,
+                                                 stop_unread_streams=stop_unread_streams),
+                              clock=self.now, log=lambda s: None)
+
+    def now(self) -> float:
+        return self.k * DT
+
+    def plant_step(self) -> None:
+        """The recorded datagrams of the next step, delivered, and what the companion sent,
+        dropped (not timed)."""
+        self._feed.recv(0.0)
+        for data in self.sent.get(self.k, ()):
+            self._feed.send(data)
+        self.k += 1
+
+    def fly(self) -> None:
+        """Replay up to the step the recorded flight reached FLY at."""
+        while self.k < self.k_fly:
+            self.plant_step()
+            self.comp.step(self.now())
+        if self.comp.phase is not Phase.FLY:
+            raise SystemExit(f"replay: no FLY at step {self.k}: {self.comp.phase}")
+
+    def close(self) -> None:
+        self._feed.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=5000)
@@ -75,9 +139,25 @@ def main() -> None:
                     help="keep the autopilot's whole onboard stream set (a shared link); "
                          "default: the companion stops what it does not read, as sitl-flight "
                          "runs it on a link of its own")
+    ap.add_argument("--alone", action="store_true",
+                    help="no plant in the process: replay what a plant sent (see above)")
+    ap.add_argument("--wait-us", type=float, default=0.0, metavar="W",
+                    help="start each cycle W µs after the last one ended (default 0)")
+    ap.add_argument("--wait", choices=("sleep", "spin"), default="sleep",
+                    help="how to wait: select (default) or a loop on the clock")
+    ap.add_argument("--cpu-latency", action="store_true",
+                    help="hold the CPU latency request (as the real-time and lockstep "
+                         "processes do)")
     args = ap.parse_args()
-    pair = CyclePair(args.mode, stop_unread_streams=not args.all_streams)
+    if args.cpu_latency:
+        print(hold_cpu_latency())
+    unread = not args.all_streams
+    pair: CyclePair | Replay = (Replay(args.mode, args.steps, stop_unread_streams=unread)
+                                if args.alone else
+                                CyclePair(args.mode, stop_unread_streams=unread))
     comp = pair.comp
+    idle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # nothing ever comes: a timer
+    wait_s = args.wait_us * 1e-6
     try:
         pair.fly()
         gc.collect()
@@ -88,6 +168,13 @@ def main() -> None:
         for i in range(args.steps):
             pair.plant_step()
             now = pair.now()
+            if wait_s > 0.0:
+                if args.wait == "sleep":
+                    select.select([idle], [], [], wait_s)
+                else:
+                    t_go = pc() + wait_s
+                    while pc() < t_go:
+                        pass
             # Companion.step's parts, timed apart (the command is sent inside _control)
             t0 = pc()
             u = comp._receive(now, None)
@@ -101,7 +188,12 @@ def main() -> None:
             raise SystemExit(f"left FLY: {comp.phase}")
     finally:
         pair.close()
+        idle.close()
     streams = "all onboard streams" if args.all_streams else "unread streams stopped"
+    if args.alone:
+        streams += ", alone (replayed)"
+    if wait_s > 0.0:
+        streams += f", {args.wait} {args.wait_us:g} µs before each"
     for what, v in (("to the command", cycle), ("whole step", whole)):
         us = v * 1e6
         print(f"companion cycle, {what} ({args.mode}, NDOB, FLY, {streams}, {args.steps} "
