@@ -3,6 +3,7 @@
 
     .venv/bin/python benchmarks/lockstep_factor.py [--scenario paper] [--controller ndob]
                                                    [--mode motors] [--out DIR]
+                                                   [--direct] [--repeat N]
 
 Flies what ``sitl-flight --scenario paper --controller ndob`` flies, through
 ``sitl_plant.flight.fly_mavlink``: sitl-plant, mavlink-bridge and companion as three
@@ -16,6 +17,9 @@ processes, the plant waiting each control step for the companion's TIMESYNC answ
 Sim time against wall time comes from the plant's .tlog (every frame stamped with simulation
 time, flushed each step): a sampler thread records (wall time, tlog size) at 50 Hz, and the
 tlog read afterwards maps a size to a simulation time. Floor: ≥ 10× real time.
+
+``--repeat N`` flies N times, one after the other, and ends with the median of each factor:
+on this shared machine one flight's factor moves by ±10 % from one minute to the next.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl_plant import flight
-from sitl_plant.scenario import load_scenario
+from sitl_plant.scenario import Scenario, load_scenario
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -114,10 +118,26 @@ def main() -> int:
     ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
                     help="the processes under SCHED_FIFO at N, with the CPU latency request "
                          "(mavlink_bridge/sched.py; needs root)")
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="fly N times and print the medians (default 1)")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     sc = load_scenario(args.scenario)
     out = args.out or Path(tempfile.mkdtemp(prefix="lockstep_factor_"))
-    folder = out / args.controller
+    factors = [fly_once(args, sc, out / (args.controller if args.repeat == 1
+                                         else f"{args.controller}-{i + 1}"))
+               for i in range(args.repeat)]
+    if args.repeat > 1:
+        whole, fly = np.median([f[0] for f in factors]), np.median([f[1] for f in factors])
+        print(f"median of {args.repeat} flights: whole flight {whole:.2f}x, FLY part "
+              f"{fly:.2f}x real time (each: "
+              + ", ".join(f"{a:.2f}/{b:.2f}" for a, b in factors) + ")")
+    return 0
+
+
+def fly_once(args: argparse.Namespace, sc: Scenario, folder: Path) -> tuple[float, float]:
+    """One flight, its figures printed; (whole-flight factor, FLY-part factor)."""
     sampler = Sampler(folder / "flight.tlog")
     start = flight._Processes.start
 
@@ -177,7 +197,7 @@ def main() -> int:
               f"({c / (t_end / sc.control_dt_s) * 1e6:5.0f} µs per control step)")
     print(f"max e_p {run.metrics.max_pos_error_m:.4f} m, "
           f"rms e_p {run.metrics.rms_pos_error_m:.4f} m (the flight is unchanged)")
-    return 0
+    return whole, fly
 
 
 if __name__ == "__main__":
