@@ -71,3 +71,59 @@ def test_a_phase_starts_the_default_streams_later_and_keeps_their_rates():
     for bad in (-0.001, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="phase"):
             s.StreamSchedule("normal", phase_s=bad)
+
+
+def test_a_stagger_spreads_a_links_default_streams_over_the_control_steps():
+    """With ``stagger_s`` (the plant's control step) the k-th default stream starts k steps
+    late, modulo its interval: every rate stays as it was, the GCS link's three 50 Hz streams
+    fall on three different control steps of five, and no step carries as many messages as
+    the busiest one without the stagger."""
+    dt = 0.004
+    plain = s.StreamSchedule("normal", sitl_extras=True)
+    spread = s.StreamSchedule("normal", sitl_extras=True, stagger_s=dt)
+    counts_plain: dict[int, int] = {}
+    counts_spread: dict[int, int] = {}
+    per_step_plain, per_step_spread = [], []
+    first: dict[int, int] = {}
+    for k in range(2500):  # 10 s
+        a, b = plain.due(k * dt), spread.due(k * dt)
+        per_step_plain.append(len(a))
+        per_step_spread.append(len(b))
+        for mid in a:
+            counts_plain[mid] = counts_plain.get(mid, 0) + 1
+        for mid in b:
+            counts_spread[mid] = counts_spread.get(mid, 0) + 1
+            first.setdefault(mid, k)
+    # the same number of each message over 10 s, give or take the one a late start misses
+    assert counts_plain.keys() == counts_spread.keys()
+    for mid, n in counts_plain.items():
+        assert n - 1 <= counts_spread[mid] <= n, mid
+    order = list(spread.defaults())
+    for mid in order:  # k-th stream: k steps late, modulo its interval (in steps)
+        period_steps = round(1.0 / spread.defaults()[mid] / dt)
+        assert first[mid] == order.index(mid) % period_steps, mid
+    fifty = [mid for mid, hz in spread.defaults().items() if hz == 50.0]
+    assert len(fifty) == 3 and len({first[mid] % 5 for mid in fifty}) == 3
+    assert max(per_step_spread) < max(per_step_plain)
+    for bad in (-0.004, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="stagger"):
+            s.StreamSchedule("normal", stagger_s=bad)
+
+
+def test_the_plant_staggers_the_ground_links_not_the_companions():
+    """sitl-plant's GCS and API links stagger their default streams by the control step; the
+    companion's onboard link keeps them in step (what it reads first stays as it was)."""
+    from mavlink_bridge.transport import MemoryTransport
+    from sitl_plant.autopilot.geo import GeoPoint
+    from sitl_plant.mav.process import DEFAULT_LINKS, PX4_HOME, PlantProcess
+
+    assert [spec.stagger for spec in DEFAULT_LINKS] == [True, True, False]
+    ends = {spec.name: MemoryTransport.pair()[0] for spec in DEFAULT_LINKS}
+    proc = PlantProcess("paper", list(DEFAULT_LINKS), home=GeoPoint(*PX4_HOME), transports=ends,
+                        log=lambda line: None)
+    try:
+        got = {link.name: link.streams.stagger_s for link in proc.server.links}
+    finally:
+        proc.close()
+    dt = proc.scenario.control_dt_s
+    assert got == {"gcs": dt, "api": dt, "onboard": 0.0}

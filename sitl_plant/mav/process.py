@@ -103,6 +103,7 @@ class LinkSpec:
     mode: str  # "normal" | "onboard" (PX4 MAVLink instance modes)
     sitl_extras: bool = False
     phase_s: float = 0.0  # the default streams' start (streams.StreamSchedule)
+    stagger: bool = False  # the default streams one control step apart (ditto)
 
 
 # The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
@@ -112,10 +113,14 @@ class LinkSpec:
 API_STREAM_PHASE_S = 0.008
 
 # PX4 SITL's instances: GCS (normal, → 14550), API/offboard (onboard, → 14540, where MAVSDK
-# listens), payload/companion (onboard, → 14030).
+# listens), payload/companion (onboard, → 14030). The ground links' default streams are
+# staggered one control step apart: their load is spread over the steps (a lockstep plant
+# builds them while its peer steps). The companion's link is not: what it reads first, and
+# when, stays as it was (it asks for its own streams and stops the others).
 DEFAULT_LINKS = (
-    LinkSpec("gcs", "udpout://127.0.0.1:14550", "normal", True),
-    LinkSpec("api", "udpout://127.0.0.1:14540", "onboard", phase_s=API_STREAM_PHASE_S),
+    LinkSpec("gcs", "udpout://127.0.0.1:14550", "normal", True, stagger=True),
+    LinkSpec("api", "udpout://127.0.0.1:14540", "onboard", phase_s=API_STREAM_PHASE_S,
+             stagger=True),
     LinkSpec("onboard", "udpout://127.0.0.1:14030", "onboard"),
 )
 
@@ -179,7 +184,8 @@ class PlantProcess:
                                      clock=lambda: self.sim.time_s, signing=signing,
                                      allow_sources=allow_sources, log=self.log)
                 opened.append(Link(spec.name, conn, streams.StreamSchedule(
-                    spec.mode, spec.sitl_extras, spec.phase_s)))
+                    spec.mode, spec.sitl_extras, spec.phase_s,
+                    stagger_s=self.scenario.control_dt_s if spec.stagger else 0.0)))
         except BaseException:
             for link in opened:
                 link.conn.transport.close()
@@ -463,9 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.sysid <= 250:
         print("sitl-plant: --sysid must be in [1, 250]", file=sys.stderr)
         return 2
-    links = [LinkSpec(f"gcs{i}", url, "normal", True)
+    links = [LinkSpec(f"gcs{i}", url, "normal", True, stagger=True)
              for i, url in enumerate(args.gcs or [DEFAULT_LINKS[0].url])]
-    links += [LinkSpec("api", args.api, "onboard", phase_s=API_STREAM_PHASE_S),
+    links += [LinkSpec("api", args.api, "onboard", phase_s=API_STREAM_PHASE_S, stagger=True),
               LinkSpec("onboard", args.onboard, "onboard")]
     try:
         if args.lockstep_peer is not None and not args.lockstep:

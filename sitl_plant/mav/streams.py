@@ -49,23 +49,36 @@ class StreamSchedule:
     ``phase_s`` (s, ≥ 0): the default streams start that long after the first :meth:`due`
     call. PX4 runs each MAVLink instance in its own thread, so two instances' streams are
     not in step; a phase keeps two links' streams of one rate off the same control step
-    (a stream set by :meth:`set_interval` starts when it is set, as before)."""
+    (a stream set by :meth:`set_interval` starts when it is set, as before).
+
+    ``stagger_s`` (s, ≥ 0; the plant passes its control step): the k-th default stream (in
+    the table's order) starts ``k · stagger_s`` later still, modulo its own interval, so the
+    streams of one link are spread over the control steps instead of all falling due on the
+    same ones (PX4's ``MavlinkStream::update`` gives each stream its own first send time
+    "which will help spacing them out on the link scheduling"). The rates are unchanged."""
 
     mode: str
     sitl_extras: bool = False
     phase_s: float = 0.0
+    stagger_s: float = 0.0
     _interval_s: dict[int, float] = field(default_factory=dict)
     _next_s: dict[int, float] = field(default_factory=dict)
+    _first_s: dict[int, float] = field(default_factory=dict)  # default stream → start offset
     _earliest_s: float = -math.inf  # no message is due before this (due()'s fast path)
 
     def __post_init__(self) -> None:
         if self.mode not in DEFAULT_RATES_HZ:
             raise ValueError(f"stream mode {self.mode!r}: must be one of "
                              f"{sorted(DEFAULT_RATES_HZ)}")
-        if not (isinstance(self.phase_s, int | float) and 0.0 <= self.phase_s < math.inf):
-            raise ValueError(f"stream phase {self.phase_s!r}: must be a finite number >= 0 s")
-        for mid in self.defaults():
-            self._interval_s[mid] = 1.0 / self.defaults()[mid]
+        for what, v in (("phase", self.phase_s), ("stagger", self.stagger_s)):
+            if not (isinstance(v, int | float) and 0.0 <= v < math.inf):
+                raise ValueError(f"stream {what} {v!r}: must be a finite number >= 0 s")
+        for k, (mid, rate) in enumerate(self.defaults().items()):
+            iv = self._interval_s[mid] = 1.0 / rate
+            off = math.fmod(k * self.stagger_s, iv)
+            if iv - off < 1e-9:  # (k · stagger a whole number of intervals, but for rounding)
+                off = 0.0
+            self._first_s[mid] = self.phase_s + off
 
     def defaults(self) -> dict[int, float]:
         rates = dict(DEFAULT_RATES_HZ[self.mode])
@@ -114,7 +127,7 @@ class StreamSchedule:
         for mid, iv in self._interval_s.items():
             nxt = next_s.get(mid)
             if nxt is None:  # (a default stream's first call)
-                nxt = next_s[mid] = now_s + self.phase_s
+                nxt = next_s[mid] = now_s + self._first_s.get(mid, self.phase_s)
             if now_s + 1e-9 >= nxt:
                 out.append(mid)
                 nxt += iv
