@@ -65,6 +65,7 @@ class TransportStats:
     packets_out: int = 0  # writes handed to the OS (one per peer for a fan-out send)
     dropped_out: int = 0  # writes not sent: no peer yet, not connected, buffer full, closed peer
     errors: int = 0  # OS errors while sending or receiving (refused, unreachable, reset)
+    foreign_in: int = 0  # datagrams a udpout transport dropped: not from its target
     last_error: str = ""
 
 
@@ -201,10 +202,14 @@ class UdpTransport(Transport):
     what arrives (MAVSDK and PX4 answer "whoever talked to us"); :meth:`send` fans out to all
     known peers, :meth:`send_to` reaches one. At most ``max_peers`` are kept (the least
     recently heard is forgotten first); with ``peer_timeout_s`` a peer silent for that long
-    is forgotten. ``listen=False`` (udpout): the socket is connected to ``host:port`` (only its
-    replies are received), bound to ``local_address`` or an ephemeral port — PX4 SITL's
-    "bind 18570, send to 14550" is ``UdpTransport("127.0.0.1", 14550, listen=False,
-    local_address=("127.0.0.1", 18570))``.
+    is forgotten. ``listen=False`` (udpout): datagrams go to ``host:port`` with ``sendto``, from
+    ``local_address`` or an ephemeral port on the address that routes there, and only what
+    comes back from ``host:port`` is received (the rest is counted in ``stats.foreign_in``) —
+    PX4 SITL's "bind 18570, send to 14550" is ``UdpTransport("127.0.0.1", 14550,
+    listen=False, local_address=("127.0.0.1", 18570))``. The socket is not ``connect``-ed, as
+    PX4's and pymavlink's are not: a target nobody listens on (a ground station not started)
+    then costs nothing, where a connected socket gets each ICMP "port unreachable" back as an
+    error that wakes its reader and fails the next send.
     """
 
     datagram = True
@@ -237,15 +242,24 @@ class UdpTransport(Transport):
         if listen:
             _bind(sock, sockaddr, host, port)
         else:
-            if local_address is not None:
-                _, laddr = _resolve(*local_address, socket.SOCK_DGRAM, passive=True)
-                _bind(sock, laddr, *local_address)
+            # A probe socket, connected, finds the route (and refuses an unreachable target
+            # now): ours is bound to the probe's local address, as connect() would bind it.
+            probe = socket.socket(family, socket.SOCK_DGRAM)
             try:
-                sock.connect(sockaddr)
+                probe.connect(sockaddr)
+                route = probe.getsockname()
             except OSError as exc:
                 sock.close()
                 raise _error(f"cannot reach {_fmt_addr(host, port)}: {exc.strerror}", exc) from None
+            finally:
+                probe.close()
+            if local_address is not None:
+                _, laddr = _resolve(*local_address, socket.SOCK_DGRAM, passive=True)
+                _bind(sock, laddr, *local_address)
+            else:
+                _bind(sock, (route[0], 0, *route[2:]), route[0], 0)
             self._target: Peer = sockaddr
+            self._target_hp = sockaddr[:2]  # (host, port): what a reply's source must be
         self._sock = sock
 
     @property
@@ -280,17 +294,17 @@ class UdpTransport(Transport):
     def send(self, data: bytes) -> None:
         if not self.listen:
             self._check_open()
-            self._send(data, None)
+            self._send(data, self._target)
             return
         super().send(data)
 
     def send_to(self, data: bytes, peer: Peer) -> None:
         self._check_open()
-        self._send(data, None if not self.listen else peer)
+        self._send(data, peer if self.listen else self._target)
 
-    def _send(self, data: bytes, peer: Peer | None) -> None:
+    def _send(self, data: bytes, peer: Peer) -> None:
         try:
-            n = self._sock.send(data) if peer is None else self._sock.sendto(data, peer)
+            n = self._sock.sendto(data, peer)
         except BlockingIOError:
             self.stats.dropped_out += 1
             return
@@ -321,10 +335,13 @@ class UdpTransport(Transport):
             except OSError as exc:  # ECONNREFUSED after sending to a closed udpout port
                 self._count_error(exc)
                 continue
-            stats.packets_in += 1
-            stats.bytes_in += n
             if self.listen:
                 self._touch(addr)
+            elif addr[:2] != self._target_hp:  # udpout: only the target's replies
+                stats.foreign_in += 1
+                continue
+            stats.packets_in += 1
+            stats.bytes_in += n
             out.append((bytes(view[:n]), addr))
         return out
 

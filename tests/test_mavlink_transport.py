@@ -247,17 +247,52 @@ def test_closed_transport_and_missing_serial_device(opened: list[Transport]) -> 
         open_transport("serial:///dev/nonexistent-tty:921600")
 
 
-def test_udpout_to_a_dead_port_counts_errors_without_raising(opened: list[Transport]) -> None:
+def test_udpout_to_a_dead_port_costs_nothing(opened: list[Transport]) -> None:
+    """A udpout target nobody listens on (a ground station not started): the kernel answers
+    each datagram with ICMP port unreachable. As PX4's and pymavlink's unconnected sockets,
+    ours sees none of it: every send goes out, no error is counted, and the socket never
+    turns readable (a connected one would wake its reader with ECONNREFUSED each time, and
+    fail the next send)."""
+    import select
+
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind(("127.0.0.1", 0))
     dead_port = probe.getsockname()[1]
     probe.close()  # nobody listens there now: the kernel answers ICMP port unreachable
     out = open_transport(f"udpout://127.0.0.1:{dead_port}")
     opened.append(out)
-    for _ in range(3):
+    assert isinstance(out, UdpTransport) and out.local_address[0] == "127.0.0.1"
+    fd = out.filenos()[0]
+    for _ in range(5):
         out.send(b"\xfd" * 10)
-        out.recv(0.01)
-    assert out.stats.errors >= 1 and "Refused" in out.stats.last_error
+        assert select.select([fd], [], [], 0.02)[0] == []
+        assert out.recv(0.0) == []
+    assert out.stats.packets_out == 5 and out.stats.dropped_out == 0
+    assert out.stats.errors == 0 and out.stats.last_error == ""
+
+
+def test_udpout_takes_only_its_targets_datagrams(opened: list[Transport]) -> None:
+    """The udpout socket is not connected, so anyone can reach its port: only what comes
+    from the target is received; the rest is counted and dropped."""
+    target = UdpTransport("127.0.0.1", 0, listen=True)
+    opened.append(target)
+    out = UdpTransport("127.0.0.1", target.local_address[1], listen=False)
+    opened.append(out)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stranger.sendto(b"not from the target", out.local_address)
+        out.send(b"hello")
+        deadline = time.monotonic() + 2.0
+        while not target.peers and time.monotonic() < deadline:
+            target.recv(0.05)
+        target.send(b"reply")
+        got: list = []
+        while not got and time.monotonic() < deadline:
+            got = out.recv(0.05)
+    finally:
+        stranger.close()
+    assert got == [(b"reply", ("127.0.0.1", target.local_address[1]))]
+    assert out.stats.foreign_in == 1 and out.stats.packets_in == 1
 
 
 # ---------------------------------------------------------------------------------------
