@@ -44,6 +44,8 @@ def main() -> int:
         ("plant_costs", []),
         ("companion_cycle", []),
         ("companion_cycle", ["--all-streams"]),
+        ("companion_cycle", ["--alone"]),
+        ("companion_cycle", ["--alone", "--wait-us", "3800", "--cpu-latency"]),
         ("jitter_floor", []),
         ("handover_floor", []),
         ("codec_costs", []),
@@ -51,15 +53,16 @@ def main() -> int:
         ("realtime_factor", []),
         ("rotorpy_anchor", []),
         ("batch_throughput", ["--full"] if args.full else []),
-        ("lockstep_factor", []),
-        ("lockstep_factor", ["--direct"]),
+        ("lockstep_factor", ["--repeat", "3"]),
+        ("lockstep_factor", ["--direct", "--repeat", "3"]),
         ("lockstep_timeline", []),
         ("realtime_loop", rt),
         ("realtime_loop", [*rt, "--direct"]),
     ]
     failed = []
     for name, extra in plan:
-        tags = "".join("_" + a.lstrip("-") for a in extra if a in ("--direct", "--all-streams"))
+        tags = "".join("_" + a.lstrip("-") for a in extra
+                       if a in ("--direct", "--all-streams", "--alone", "--wait-us"))
         path = out / f"{name}{tags}.txt"
         cmd = [sys.executable, str(HERE / f"{name}.py"), *extra]
         print(f"\n=== {name}: {' '.join(cmd[1:])} (load {_load()})", flush=True)
