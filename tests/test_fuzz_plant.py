@@ -32,7 +32,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 
-from mavlink_bridge.params import param_set_message
+from mavlink_bridge.params import param_set_message, shortest_float32
 
 FAST = settings(derandomize=True, deadline=None, database=None, max_examples=150,
                 suppress_health_check=list(HealthCheck))
@@ -420,7 +420,9 @@ def _param_case(index: int, value: float, type_ok: bool) -> None:
     else:
         msg = param_set_message(1, 1, e.name, value, 9) if mav_type == 9 else \
             param_set_message(1, 1, e.name, 7, 6)
-        v = value if mav_type == 9 else 7
+        # a REAL32 value is snapped to the shortest decimal of its float32, as the plant does
+        # (0.03f = 0.0299999993 is 0.03: at BAT_EMERGEN_THR's minimum, so valid)
+        v = shortest_float32(value) if mav_type == 9 else 7
     r.gcs.send(msg)
     TALLY.inputs["plant"] += 1
     stepped(r, "plant", 1)
@@ -454,6 +456,28 @@ def test_param_set_nan_out_of_range_and_wrong_type(index, value, type_ok):
        st.booleans())
 def test_param_set_long_campaign(index, value, type_ok):
     _param_case(index, value, type_ok)
+
+
+def test_param_set_to_the_float32_of_a_bound_is_valid():
+    """Found by the long campaign: BAT_EMERGEN_THR (minimum 0.03) set to 0.03f, which is
+    0.0299999993 as a double. The plant snaps a REAL32 to the shortest decimal of its float32
+    (0.03) and accepts it; the case's oracle must judge it the same way (it once called it
+    invalid, and the value it then left set made the campaign's replay inconsistent)."""
+    r = rig("ground")
+    table = r.server.params.table
+    index = next(i for i, e in enumerate(table.entries) if e.name == "BAT_EMERGEN_THR")
+    e = table.entries[index]
+    value = float(np.float32(e.spec.min))
+    assert value < e.spec.min  # the double below the bound: the case this is about
+    before = table.value(e.index)
+    _param_case(index, value, True)  # judged valid: set, then put back
+    assert r.server.params.table.value(e.index) == before
+    r.gcs.send(param_set_message(1, 1, e.name, value, 9))
+    stepped(r, "plant", 1)
+    assert r.server.params.table.value(e.index) == e.spec.min  # taken, as 0.03
+    r.gcs.send(param_set_message(1, 1, e.name, before, e.mav_type))
+    stepped(r, "plant", 1)
+    assert r.server.params.table.value(e.index) == before
 
 
 def test_param_set_unknown_name_and_for_another_component():
