@@ -17,7 +17,7 @@ import struct
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -469,10 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.sysid <= 250:
         print("sitl-plant: --sysid must be in [1, 250]", file=sys.stderr)
         return 2
-    links = [LinkSpec(f"gcs{i}", url, "normal", True, stagger=True)
-             for i, url in enumerate(args.gcs or [DEFAULT_LINKS[0].url])]
-    links += [LinkSpec("api", args.api, "onboard", phase_s=API_STREAM_PHASE_S, stagger=True),
-              LinkSpec("onboard", args.onboard, "onboard")]
+    gcs, api, onboard = DEFAULT_LINKS  # (their modes, phases and staggers; the URLs given)
+    links = [replace(gcs, name=f"gcs{i}", url=url) for i, url in enumerate(args.gcs or [gcs.url])]
+    links += [replace(api, url=args.api), replace(onboard, url=args.onboard)]
     try:
         if args.lockstep_peer is not None and not args.lockstep:
             raise ConfigError("--lockstep-peer needs --lockstep")

@@ -127,7 +127,7 @@ class StreamSchedule:
         for mid, iv in self._interval_s.items():
             nxt = next_s.get(mid)
             if nxt is None:  # (a default stream's first call)
-                nxt = next_s[mid] = now_s + self._first_s.get(mid, self.phase_s)
+                nxt = next_s[mid] = now_s + self._first_s[mid]
             if now_s + 1e-9 >= nxt:
                 out.append(mid)
                 nxt += iv
