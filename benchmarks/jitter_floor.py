@@ -8,7 +8,9 @@ arithmetic (no allocation after the first call, the collector off, no I/O), size
 ``--work-us`` µs, ``--n`` times: back to back, and with a 4 ms sleep before each (as a 250 Hz
 loop waits for its next sample). Its spread is the machine's, not the code's: interrupts,
 the hypervisor, caches and clocks after a sleep. A cycle of median m can expect a p99 near
-m times the ratio printed here.
+m times the ratio printed here; or, since a slow repetition is one that something outside
+the process hit, and the hit costs about the same whatever the work is, near m plus the
+p99 − p50 printed here.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def main() -> None:
         us = ts * 1e6
         p50, p90, p99 = np.percentile(us, [50, 90, 99])
         print(f"fixed work, {label:18s}: p50 {p50:6.0f} µs  p90 {p90:6.0f}  p99 {p99:6.0f}  "
-              f"max {us.max():6.0f}  p99/p50 {p99 / p50:.2f}")
+              f"max {us.max():6.0f}  p99/p50 {p99 / p50:.2f}  p99 - p50 {p99 - p50:4.0f} µs")
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ def main() -> int:
         ("companion_cycle", ["--all-streams"]),
         ("companion_cycle", ["--alone"]),
         ("companion_cycle", ["--alone", "--wait-us", "3800", "--cpu-latency"]),
+        ("cycle_instructions", []),
         ("jitter_floor", []),
         ("handover_floor", []),
         ("codec_costs", []),
