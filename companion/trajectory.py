@@ -9,8 +9,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from companion.frozen import builder
 from companion.params import ConfigError
 from companion.types import TrajectoryPoint
+
+# the helix is sampled at every control step: its point without the frozen __init__'s cost
+_point = builder(TrajectoryPoint)
 
 
 class Trajectory(Protocol):
@@ -37,12 +41,12 @@ class Helix:
         c, s = math.cos(w * t_s), math.sin(w * t_s)
         ax, ay = self.amp_x_m, self.amp_y_m
         o = self.origin_ned_m
-        return TrajectoryPoint(
-            pos_ned_m=np.array([o[0] + ax * c, o[1] + ay * s, o[2] - self.climb_m_s * t_s]),
-            vel_ned_m_s=np.array([-ax * w * s, ay * w * c, -self.climb_m_s]),
-            acc_ned_m_s2=np.array([-ax * w * w * c, -ay * w * w * s, 0.0]),
-            jerk_ned_m_s3=np.array([ax * w**3 * s, -ay * w**3 * c, 0.0]),
-            yaw_rad=self.yaw_rad,
+        return _point(  # TrajectoryPoint(pos, vel, acc, jerk, yaw, yaw rate 0, yaw acc 0)
+            np.array([o[0] + ax * c, o[1] + ay * s, o[2] - self.climb_m_s * t_s]),
+            np.array([-ax * w * s, ay * w * c, -self.climb_m_s]),
+            np.array([-ax * w * w * c, -ay * w * w * s, 0.0]),
+            np.array([ax * w**3 * s, -ay * w**3 * c, 0.0]),
+            self.yaw_rad, 0.0, 0.0,
         )
 
 

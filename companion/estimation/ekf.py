@@ -474,6 +474,9 @@ _LOCAL = threading.local()
 def _filter_for(config: EkfConfig) -> _Filter:
     """The scratch filter for ``config``, built once per thread (keyed by identity: hashing
     is slow)."""
+    last: tuple[EkfConfig, _Filter] | None = getattr(_LOCAL, "last", None)
+    if last is not None and last[0] is config:  # the usual case: one filter steps
+        return last[1]
     filters: dict[int, tuple[EkfConfig, _Filter]] | None = getattr(_LOCAL, "filters", None)
     if filters is None:
         filters = _LOCAL.filters = {}
@@ -483,6 +486,7 @@ def _filter_for(config: EkfConfig) -> _Filter:
             filters.clear()
         entry = (config, _Filter(config))
         filters[id(config)] = entry
+    _LOCAL.last = entry
     return entry[1]
 
 
@@ -671,8 +675,8 @@ def ekf_step(
     n_att_ok, n_pos_ok = state.n_att_applied, state.n_pos_applied
     n_att_gate, n_pos_gate = state.n_att_gated, state.n_pos_gated
     nis_att, nis_pos = state.nis_att, state.nis_pos
-    for (kind, *_), (applied, nis) in zip(rows, results, strict=True):
-        if kind == _jit.KIND_ATT:
+    for row, (applied, nis) in zip(rows, results, strict=True):
+        if row[0] == _jit.KIND_ATT:
             nis_att = nis
             if applied:
                 n_att_ok += 1

@@ -133,6 +133,7 @@ class SampleReject(enum.Enum):
 
 _attitude = builder(AttitudeSample)  # the 250 Hz samples, without the frozen __init__'s cost
 _imu = builder(ImuSample)
+_position = builder(PositionSample)
 
 
 def _finite(*values: float) -> bool:
@@ -180,7 +181,7 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
             return None, SampleReject.NON_FINITE
         if not (_within(limits.max_pos_m, *p) and _within(limits.max_vel_m_s, *v)):
             return None, SampleReject.ABSURD
-        return PositionSample(msg.time_boot_ms / 1e3, np.array(p), np.array(v)), None
+        return _position(msg.time_boot_ms / 1e3, np.array(p), np.array(v)), None
     return None, None
 
 
@@ -630,7 +631,7 @@ class CompanionLink:
         for rm in self.conn.poll(0.0) if received is None else received:
             msg = rm.msg
             mid = msg.get_msgId()
-            src = (rm.system_id, rm.component_id)
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
             from_target = src == self.target
             if from_target:
                 # heard when it was received (a message read during a lockstep stall, e.g.
@@ -727,15 +728,16 @@ class CompanionLink:
             self.stats.rejected[f"{kind}: {why.value if why else '?'}"] += 1
             return
         kind = _KIND[type(sample)]
+        t = sample.time_s
         last = self._last_time.get(kind)
-        if not self._is_new(kind, sample.time_s):
-            self.stats.rejected[f"{kind}: {SampleReject.STALE.value}"] += 1
-            return
-        if last is not None and sample.time_s <= last:
-            self.stats.clock_resets += 1
-            self._log(f"{kind} clock went back {last - sample.time_s:.3f} s: "
-                      "autopilot restarted?")
-        self._last_time[kind] = sample.time_s
+        if last is not None:
+            if not (t > last or t < last - _REBOOT_JUMP_S):  # not _is_new (inlined: 250 Hz)
+                self.stats.rejected[f"{kind}: {SampleReject.STALE.value}"] += 1
+                return
+            if t <= last:
+                self.stats.clock_resets += 1
+                self._log(f"{kind} clock went back {last - t:.3f} s: autopilot restarted?")
+        self._last_time[kind] = t
         self._last_arrival[kind] = now_s
         if kind == "attitude":
             self._att_ms = msg.time_boot_ms

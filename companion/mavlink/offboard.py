@@ -328,6 +328,7 @@ class OffboardState:
 
 
 _build_state = builder(OffboardState)
+_setpoint = builder(Setpoint)  # FLY's setpoint, at every step
 
 
 def _with_last_step(st: OffboardState, now_s: float) -> OffboardState:
@@ -575,7 +576,7 @@ class OffboardMachine:
             out.append(Setpoint(SetpointKind.GOTO, st.plan.sample(now_s - st.since_s)))
         elif ph is Phase.FLY:
             t = now_s - st.fly_t0_s
-            out.append(Setpoint(SetpointKind.TRAJECTORY, self.config.trajectory.sample(t), t))
+            out.append(_setpoint(SetpointKind.TRAJECTORY, self.config.trajectory.sample(t), t))
         return tuple(out)
 
 

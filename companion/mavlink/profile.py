@@ -228,7 +228,14 @@ def actuator_controls_message(controls: Sequence[float], *, target: Target,
         _finite("actuator controls", *c)
     if min(c) < 0.0 or max(c) > 1.0:
         raise ValueError(f"actuator controls must be in [0, 1], got {c}")
-    c += [0.0] * (MAX_ACTUATOR_CONTROLS - len(c))
+    return _actuator_controls_checked(c, target, time_usec)
+
+
+def _actuator_controls_checked(c: list[float], target: Target, time_usec: int) -> Any:
+    """:func:`actuator_controls_message` for controls already checked: 1..8 Python floats
+    in [0, 1] (the motor path checks them once, at 250 Hz)."""
+    if len(c) < MAX_ACTUATOR_CONTROLS:
+        c = c + [0.0] * (MAX_ACTUATOR_CONTROLS - len(c))
     return M.MAVLink_set_actuator_control_target_message(int(time_usec), 0, target[0],
                                                          target[1], c)
 
@@ -521,8 +528,10 @@ class Px4Profile:
 
     def motor_setpoint(self, omega_rad_s: Sequence[float], *, target: Target,
                        time_usec: int) -> Any:
-        return actuator_controls_message(self._motor_controls(omega_rad_s), target=target,
-                                         time_usec=time_usec)
+        c = self._motor_controls(omega_rad_s)  # checked: finite, one per rotor, in [0, 1]
+        if not 1 <= len(c) <= MAX_ACTUATOR_CONTROLS:  # (more rotors than the group has)
+            return actuator_controls_message(c, target=target, time_usec=time_usec)  # raises
+        return _actuator_controls_checked(c, target, time_usec)
 
     def attitude_setpoint(self, q_wxyz: Sequence[float], thrust_n: float, *, target: Target,
                           time_boot_ms: int) -> Any:
