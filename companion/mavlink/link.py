@@ -483,6 +483,9 @@ class CompanionLink:
             frozenset(stop_unread) | _LINK_READS | {r.msg_id for r in self._stream_list}
         self._stopped: set[int] = set()
         self._params: ParamFetch | None = None
+        # (object, its done, its ready): both are immutable, and asked about at every step
+        self._streams_flags: tuple[StreamRequests | None, bool, bool] = (None, False, False)
+        self._params_flags: tuple[ParamFetch | None, bool] = (None, False)
         self._autopilot: AutopilotStatus | None = None
         self._fresh = False
         self._boot_s: float | None = None
@@ -695,12 +698,12 @@ class CompanionLink:
             for msg in unread:  # (after a (re)start of the requests, which forgets them)
                 if msg.get_msgId() not in self._stopped:
                     self._stop_stream(msg.get_msgId(), msg.get_type())
-            if acks or not self._streams.done:  # (a finished exchange has nothing to do)
+            if acks or not self._stream_flags()[1]:  # (a finished exchange: nothing to do)
                 self._streams, cmds = self._streams.step(acks, now_s, retry_s=self.retry_s,
                                                          max_attempts=self.max_attempts)
                 for cmd, conf in cmds:
                     self.send_command_long(cmd, conf)
-            if pvals or (self._params is not None and not self._params.done):
+            if pvals or (self._params is not None and not self._params_done()):
                 self._param_step(pvals, now_s)
         if now_s >= self._next_hb_s:
             self.conn.send(M.MAVLink_heartbeat_message(
@@ -710,8 +713,24 @@ class CompanionLink:
             nxt = self._next_hb_s + self.heartbeat_period_s
             self._next_hb_s = nxt if nxt > now_s else now_s + self.heartbeat_period_s
         return _build_update(now_s, tuple(samples), tuple(acks), fresh, self._autopilot,
-                             self.samples_fresh(now_s), self._streams.ready, tuple(texts),
+                             self.samples_fresh(now_s), self._stream_flags()[2], tuple(texts),
                              tuple(pvals), tuple(others))
+
+    def _stream_flags(self) -> tuple[StreamRequests | None, bool, bool]:
+        """(requests, done, ready) of the stream requests, worked out again only when they
+        changed (they are immutable)."""
+        f = self._streams_flags
+        if f[0] is not self._streams:
+            s = self._streams
+            f = self._streams_flags = (s, s.done, s.ready)
+        return f
+
+    def _params_done(self) -> bool:
+        """``self._params.done``, worked out again only when the fetch changed (immutable)."""
+        f = self._params_flags
+        if f[0] is not self._params:
+            f = self._params_flags = (self._params, self._params is None or self._params.done)
+        return f[1]
 
     def _stop_stream(self, msg_id: int, name: str) -> None:
         """Ask the autopilot to stop sending ``msg_id`` (queued after the other requests)."""
