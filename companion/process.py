@@ -500,14 +500,17 @@ class Companion:
         self.pid = PidController(self.pid_gains, self.vehicle, self._alloc)
 
     def _estimate(self, samples: tuple, now_s: float) -> None:
+        off = self._offset_s
         for s in samples:
-            self._offset_s = max(self._offset_s, s.time_s - now_s)
+            if s.time_s - now_s > off:  # (max() and a store per sample, written out)
+                off = s.time_s - now_s
             if isinstance(s, AttitudeSample):
                 self._att = s
             elif isinstance(s, PositionSample):
                 self._pos = s
             else:
                 self._imu = s
+        self._offset_s = off
         if self.ekf is None:
             if self._att is None or self._pos is None:
                 return

@@ -96,7 +96,10 @@ class Phase(enum.Enum):
 
     @property
     def terminal(self) -> bool:
-        return self in (Phase.DONE, Phase.ABORTED)
+        return self in _TERMINAL
+
+
+_TERMINAL = frozenset((Phase.DONE, Phase.ABORTED))
 
 
 class SetpointKind(enum.Enum):
@@ -418,7 +421,7 @@ class OffboardMachine:
         cfg = self.config
         out: list[Action] = []
         st = state
-        if st.phase.terminal:
+        if st.phase in _TERMINAL:
             return st, ()
         if st.started_s != st.started_s:
             st = replace(st, started_s=now_s, since_s=now_s)
