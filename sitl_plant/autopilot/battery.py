@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from companion.frozen import builder
 from companion.params import ParamGroup, param
 from sitl_plant.autopilot.params import AutopilotParams
 
@@ -49,6 +50,9 @@ class BatteryState:
     current_a: float = 0.0
 
 
+_battery_state = builder(BatteryState)  # every control step, without the frozen __init__
+
+
 def open_circuit_voltage(soc: float, params: AutopilotParams) -> float:
     """Pack open-circuit voltage (V) at state of charge ``soc``."""
     s = min(max(soc, 0.0), 1.0)
@@ -66,9 +70,9 @@ def battery_step(state: BatteryState, power_w: float, dt_s: float, params: Autop
     i = power_w / v if v > 0.0 else 0.0
     cap = params.bat_capacity_mah
     if cap <= 0.0:
-        return BatteryState(state.soc, state.consumed_mah + i * dt_s / 3.6, v, i)
+        return _battery_state(state.soc, state.consumed_mah + i * dt_s / 3.6, v, i)
     used = i * dt_s / 3.6  # mAh
-    return BatteryState(max(0.0, state.soc - used / cap), state.consumed_mah + used, v, i)
+    return _battery_state(max(0.0, state.soc - used / cap), state.consumed_mah + used, v, i)
 
 
 def load_power_w(thrust_n: float, hover_thrust_n: float, armed: bool,

@@ -392,6 +392,8 @@ class MotorTarget:
     controls: Any
 
 
+_motor_target = builder(MotorTarget)  # every motor-mode setpoint (250 Hz)
+
 OffboardTarget = PositionTarget | AttitudeTarget | MotorTarget
 
 
@@ -470,7 +472,7 @@ def validate_target(target: OffboardTarget, n_rotors: int) -> OffboardTarget:
                 if not all(map(math.isfinite, c)):
                     raise ValueError(f"controls: non-finite value in {list(c)}")
                 raise ValueError(f"controls: must be in [0, 1], got {list(c)}")
-        return MotorTarget(c)
+        return _motor_target(c)
     raise ValueError(f"unknown offboard target {target!r}")
 
 
