@@ -630,7 +630,6 @@ class CompanionLink:
         others: list[Any] = []
         unread: list[Any] = []  # from the autopilot, for no one here (stop_unread)
         tgt_sys, tgt_comp = self.target
-        me = (self.conn.system_id, self.conn.component_id)
         for rm in self.conn.poll(0.0) if received is None else received:
             msg = rm.msg
             mid = msg.get_msgId()
@@ -654,7 +653,7 @@ class CompanionLink:
                     others.append(msg)
             elif mid == _ID_COMMAND_ACK and from_target:
                 ts, tc = msg.target_system, msg.target_component
-                if ts in (0, me[0]) and tc in (0, me[1]):
+                if ts in (0, self.conn.system_id) and tc in (0, self.conn.component_id):
                     self.stats.acks += 1
                     acks.append(CommandAck(msg.command, msg.result, now_s, msg.progress,
                                            msg.result_param2))
