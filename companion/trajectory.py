@@ -9,12 +9,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from companion.frozen import builder
 from companion.params import ConfigError
-from companion.types import TrajectoryPoint
-
-# the helix is sampled at every control step: its point without the frozen __init__'s cost
-_point = builder(TrajectoryPoint)
+from companion.types import TrajectoryPoint, build_trajectory_point
 
 
 class Trajectory(Protocol):
@@ -41,7 +37,7 @@ class Helix:
         c, s = math.cos(w * t_s), math.sin(w * t_s)
         ax, ay = self.amp_x_m, self.amp_y_m
         o = self.origin_ned_m
-        return _point(  # TrajectoryPoint(pos, vel, acc, jerk, yaw, yaw rate 0, yaw acc 0)
+        return build_trajectory_point(  # (pos, vel, acc, jerk, yaw, yaw rate 0, yaw acc 0)
             np.array([o[0] + ax * c, o[1] + ay * s, o[2] - self.climb_m_s * t_s]),
             np.array([-ax * w * s, ay * w * c, -self.climb_m_s]),
             np.array([-ax * w * w * c, -ay * w * w * s, 0.0]),

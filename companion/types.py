@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.frozen import builder
+
 N_ROTORS = 8
 
 
@@ -88,3 +90,14 @@ class ActuatorCommand:
 
     rotor_omega_rad_s: np.ndarray  # (8,)
     wrench: WrenchCommand
+
+
+# Fast constructors (companion/frozen.py: every field, in order, without the frozen
+# __init__'s per-field cost) of the types that the plant, the link and the controllers build
+# at every step; one per type, for all of them.
+build_attitude_sample = builder(AttitudeSample)
+build_position_sample = builder(PositionSample)
+build_imu_sample = builder(ImuSample)
+build_trajectory_point = builder(TrajectoryPoint)
+build_wrench = builder(WrenchCommand)
+build_actuator_command = builder(ActuatorCommand)

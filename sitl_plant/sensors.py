@@ -42,16 +42,15 @@ from typing import Any
 
 import numpy as np
 
-from companion.frozen import builder
 from companion.geometry import quat_to_euler_floats
 from companion.params import ConfigError, ParamGroup, param
-from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample
+from companion.types import (
+    Measurement,
+    build_attitude_sample,
+    build_imu_sample,
+    build_position_sample,
+)
 from sitl_plant.physics import PlantOutput, RigidBodyState
-
-# the samples of every sensor tick (time, then the two vectors), without the frozen __init__
-_imu_sample = builder(ImuSample)
-_attitude_sample = builder(AttitudeSample)
-_position_sample = builder(PositionSample)
 
 _TIME_EPS_S = 1e-9
 _BLOCK = 2048  # noise rows drawn at a time (per sensor)
@@ -363,17 +362,17 @@ class SensorSuite:
         if i == 0:
             assert sf is not None
             n0, n1, n2, n3, n4, n5 = self._imu.next().tolist()
-            return _imu_sample(t_k, np.array((sf[0] + n0, sf[1] + n1, sf[2] + n2)),
-                               np.array((y[10] + n3, y[11] + n4, y[12] + n5)))
+            return build_imu_sample(t_k, np.array((sf[0] + n0, sf[1] + n1, sf[2] + n2)),
+                                    np.array((y[10] + n3, y[11] + n4, y[12] + n5)))
         if i == 1:
             n0, n1, n2, n3, n4, n5 = self._att.next().tolist()
             roll, pitch, yaw = quat_to_euler_floats(y[6], y[7], y[8], y[9])
-            return _attitude_sample(
+            return build_attitude_sample(
                 t_k, np.array((_wrap(roll + n0), pitch + n1, _wrap(yaw + n2))),
                 np.array((y[10] + n3, y[11] + n4, y[12] + n5)))
         n0, n1, n2, n3, n4, n5 = self._pos.next().tolist()
-        return _position_sample(t_k, np.array((y[0] + n0, y[1] + n1, y[2] + n2)),
-                                np.array((y[3] + n3, y[4] + n4, y[5] + n5)))
+        return build_position_sample(t_k, np.array((y[0] + n0, y[1] + n1, y[2] + n2)),
+                                     np.array((y[3] + n3, y[4] + n4, y[5] + n5)))
 
 
 def config_to_dict(config: SensorConfig) -> dict[str, Any]:

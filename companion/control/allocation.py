@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.frozen import builder
-from companion.types import WrenchCommand
+from companion.types import WrenchCommand, build_wrench
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,15 +185,12 @@ class UnlimitedAllocator:
         return _wrench_of(self.effectiveness, omega_rad_s)
 
 
-_wrench = builder(WrenchCommand)
-
-
 def _wrench_of(effectiveness: np.ndarray, omega_rad_s: np.ndarray) -> WrenchCommand:
     """M ω²: the plant's motor path calls this at every control step. ``dot`` hands the
     product to the same BLAS gemv as ``@`` does for these arrays (the same result: the
     lockstep and in-process CSVs are byte-identical), with ~0.3 µs less overhead on 4×8."""
     w = effectiveness.dot(np.asarray(omega_rad_s, dtype=float) ** 2)
-    return _wrench(float(w[0]), w[1:4].copy())
+    return build_wrench(float(w[0]), w[1:4].copy())
 
 
 def _floats3(v: np.ndarray) -> tuple[float, float, float]:

@@ -39,7 +39,14 @@ from companion.control.vehicle import VehicleModel
 from companion.frozen import builder
 from companion.geometry import GRAVITY_M_S2
 from companion.params import ParamGroup, param
-from companion.types import ActuatorCommand, StateEstimate, TrajectoryPoint, WrenchCommand
+from companion.types import (
+    ActuatorCommand,
+    StateEstimate,
+    TrajectoryPoint,
+    WrenchCommand,
+    build_actuator_command,
+    build_wrench,
+)
 
 
 @dataclass(frozen=True)
@@ -556,7 +563,7 @@ class NdobController:
         tau = out[_O_TAU]
         omega = out[s_omega]
         # the seven result objects built without the frozen __init__'s cost (companion/frozen.py)
-        achieved = _wrench(f_achieved, out[_O_TQACH])
+        achieved = build_wrench(f_achieved, out[_O_TQACH])
         if lagless:  # as the Python path: the realised wrench is the achieved one
             rotor_pred, tq_applied = omega, achieved.torque_frd_nm
         else:
@@ -567,8 +574,8 @@ class NdobController:
             rotor_pred, f_applied, tq_applied, tau,
         )
         return new_state, _output(
-            command=_actuator(omega, achieved),
-            requested=_wrench(f, tau),
+            command=build_actuator_command(omega, achieved),
+            requested=build_wrench(f, tau),
             euler_sp_rad=out[_O_EUL],
             d_p_hat_m_s2=out[_O_DP],
             d_eta_hat_rad_s2=out[_O_DETA],
@@ -666,8 +673,6 @@ class NdobController:
 
 
 # the compiled step's result objects (NdobController.step), built by companion/frozen.py
-_wrench = builder(WrenchCommand)
-_actuator = builder(ActuatorCommand)
 _output = builder(ControlOutput)
 _ndob_state = builder(NdobState)
 _pos_state = builder(PositionLoopState)

@@ -61,7 +61,15 @@ from companion.mavlink.profile import (
     command_step,
 )
 from companion.params import ConfigError
-from companion.types import AttitudeSample, ImuSample, Measurement, PositionSample
+from companion.types import (
+    AttitudeSample,
+    ImuSample,
+    Measurement,
+    PositionSample,
+    build_attitude_sample,
+    build_imu_sample,
+    build_position_sample,
+)
 from mavlink_bridge.connection import MavConnection, ReceivedMessage, timing_log
 from mavlink_bridge.params import (
     MAV_PARAM_TYPE_REAL32,
@@ -131,11 +139,6 @@ class SampleReject(enum.Enum):
     STALE = "stale"  # older than or as old as the last sample of its kind
 
 
-_attitude = builder(AttitudeSample)  # the 250 Hz samples, without the frozen __init__'s cost
-_imu = builder(ImuSample)
-_position = builder(PositionSample)
-
-
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -160,7 +163,7 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
         if not (-lim_a <= r <= lim_a and -lim_a <= y <= lim_a and -lim_p <= p <= lim_p
                 and -lim_w <= wr <= lim_w and -lim_w <= wp <= lim_w and -lim_w <= wy <= lim_w):
             return None, SampleReject.ABSURD
-        return _attitude(msg.time_boot_ms / 1e3, np.array((r, p, y)),
+        return build_attitude_sample(msg.time_boot_ms / 1e3, np.array((r, p, y)),
                          np.array((wr, wp, wy))), None
     if mid == _ID_HIGHRES_IMU:  # 250 Hz too: written out as ATTITUDE
         if msg.fields_updated & _IMU_FIELDS != _IMU_FIELDS:
@@ -173,7 +176,7 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
         if not (-lim_a <= ax <= lim_a and -lim_a <= ay <= lim_a and -lim_a <= az <= lim_a
                 and -lim_w <= gx <= lim_w and -lim_w <= gy <= lim_w and -lim_w <= gz <= lim_w):
             return None, SampleReject.ABSURD
-        return _imu(msg.time_usec / 1e6, np.array((ax, ay, az)),
+        return build_imu_sample(msg.time_usec / 1e6, np.array((ax, ay, az)),
                     np.array((gx, gy, gz))), None
     if mid == _ID_LOCAL_POSITION_NED:
         p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
@@ -181,7 +184,7 @@ def decode_sample(msg: Any, limits: SampleLimits = SampleLimits()
             return None, SampleReject.NON_FINITE
         if not (_within(limits.max_pos_m, *p) and _within(limits.max_vel_m_s, *v)):
             return None, SampleReject.ABSURD
-        return _position(msg.time_boot_ms / 1e3, np.array(p), np.array(v)), None
+        return build_position_sample(msg.time_boot_ms / 1e3, np.array(p), np.array(v)), None
     return None, None
 
 
@@ -725,10 +728,12 @@ class CompanionLink:
         return f
 
     def _params_done(self) -> bool:
-        """``self._params.done``, worked out again only when the fetch changed (immutable)."""
-        f = self._params_flags
-        if f[0] is not self._params:
-            f = self._params_flags = (self._params, self._params is None or self._params.done)
+        """``self._params.done`` (a fetch is running), worked out again only when the fetch
+        changed (it is immutable)."""
+        p, f = self._params, self._params_flags
+        assert p is not None
+        if f[0] is not p:
+            f = self._params_flags = (p, p.done)
         return f[1]
 
     def _stop_stream(self, msg_id: int, name: str) -> None:

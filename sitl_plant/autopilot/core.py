@@ -108,6 +108,7 @@ from companion.types import (
     StateEstimate,
     TrajectoryPoint,
     WrenchCommand,
+    build_actuator_command,
 )
 from sitl_plant.autopilot.battery import (
     LEVEL_CRITICAL,
@@ -596,7 +597,6 @@ class _Work:
 
 # AutopilotState(...) without the frozen __init__'s ~6 µs (companion/frozen.py): twice a step
 _build_state = builder(AutopilotState)
-_actuator_command = builder(ActuatorCommand)  # every control step (the motor path)
 
 
 def _generate_copiers() -> tuple[Any, Any]:
@@ -1566,7 +1566,7 @@ class Autopilot:
             wmin, span = self._wmin, self._wmax - self._wmin
             om = [wmin + x * span for x in w.req_omega]
             omega = np.array(om)
-            cmd = _actuator_command(omega, self._alloc.wrench_of(omega))
+            cmd = build_actuator_command(omega, self._alloc.wrench_of(omega))
         else:
             assert est is not None
             try:
