@@ -19,8 +19,12 @@
 
 **Clocks.** ``now_s`` is the companion's clock (monotonic in :meth:`run`, simulation time in
 lockstep tests). The samples carry the autopilot's boot time; the EKF runs in that clock at
-``now_s + offset``, ``offset = max(sample.time_s − arrival now_s)`` over all samples (the
-offset seen with the least latency), never before the filter's own time.
+``now_s + offset``, ``offset = max(sample.time_s − arrival now_s)`` (the offset seen with the
+least latency) over the samples of the last 0.5–1 s (``OFFSET_WINDOW_S``; over all samples in
+lockstep, where the two clocks are one), never before the filter's own time. The window
+follows an autopilot clock that runs slower than ours (its crystal; a simulator that fell
+behind the wall clock after a pause), which an all-time maximum never would: the samples
+would look older and older until the EKF rejected them (``EKF_MAX_LAT``).
 
 **Trajectory.** The paper's helix (a_x 2 m, a_y 1 m, ω π/2 rad/s, climb 0.5 m/s) placed when
 the first estimate exists: its start (t = 0) is ``climb_m`` above the vehicle's position.
@@ -113,6 +117,8 @@ _ACTIVE = (SetpointKind.GOTO, SetpointKind.TRAJECTORY)
 # Motor-mode take-off (PX4: COM_SPOOLUP_TIME 1 s, then MPC_TKO_RAMP_T): idle, then a ramp of
 # the collective (fractions of the hover thrust) until the vehicle has risen LIFTOFF_M.
 LIFTOFF_M = 0.1
+# s: the clock offset is the least-latency one of the last half to whole window ("Clocks")
+OFFSET_WINDOW_S = 1.0
 SPOOLUP_S = 1.0
 TAKEOFF_RAMP_S = 1.5
 IDLE_THRUST = 0.15
@@ -243,6 +249,10 @@ class Companion:
         self._ctrl: object | None = None  # controller state while active (GOTO/FLY/HANDBACK)
         self._thrust_prev_n = self.vehicle.mass_kg * 9.81  # attitude mode: last thrust sent
         self._offset_s = -math.inf  # autopilot clock − companion clock (least latency)
+        # the offset's window: the maxima of this half-window and of the last, and the end of
+        # this one (run_lockstep: never reached, the offset is the all-time maximum)
+        self._offset_cur_s = self._offset_prev_s = -math.inf
+        self._offset_end_s = -math.inf
         self._att: AttitudeSample | None = None
         self._pos: PositionSample | None = None
         self._imu: ImuSample | None = None
@@ -500,7 +510,12 @@ class Companion:
         self.pid = PidController(self.pid_gains, self.vehicle, self._alloc)
 
     def _estimate(self, samples: tuple, now_s: float) -> None:
-        off = self._offset_s
+        off = self._offset_cur_s
+        if now_s >= self._offset_end_s:  # a new half-window (not in lockstep)
+            half = 0.5 * OFFSET_WINDOW_S
+            self._offset_prev_s = off if now_s < self._offset_end_s + half else -math.inf
+            off = -math.inf
+            self._offset_end_s = now_s + half
         for s in samples:
             if s.time_s - now_s > off:  # (max() and a store per sample, written out)
                 off = s.time_s - now_s
@@ -510,7 +525,9 @@ class Companion:
                 self._pos = s
             else:
                 self._imu = s
-        self._offset_s = off
+        self._offset_cur_s = off
+        prev = self._offset_prev_s
+        self._offset_s = off if off > prev else prev
         if self.ekf is None:
             if self._att is None or self._pos is None:
                 return
@@ -722,6 +739,7 @@ class Companion:
         wall time (the plant stopped or died): the clock goes on with the wall clock from the
         last tick, so the heartbeat timeout and the handback rules apply as in real time."""
         self._lockstep = True
+        self._offset_end_s = math.inf  # one clock: no window
         conn = self.link.conn
         target = self.link.target
         buf: list[ReceivedMessage] = []

@@ -23,14 +23,15 @@ DT = 0.004
 class Lockstep:
     """Plant process + Companion over in-memory links, alternating control steps."""
 
-    def __init__(self, config: CompanionConfig) -> None:
+    def __init__(self, config: CompanionConfig, comp_clock_rate: float = 1.0) -> None:
         self.k = 0
+        self.rate = comp_clock_rate  # the companion's clock s per plant s
         a, b = MemoryTransport.pair(clock=self.now)
         self.proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
                                  home=GeoPoint(*PX4_HOME), transports={"onboard": a},
                                  log=lambda s: None)
         self.logs: list[str] = []
-        self.comp = Companion(b, config, clock=self.now, log=self.logs.append)
+        self.comp = Companion(b, config, clock=self.comp_now, log=self.logs.append)
         self.errors: list[np.ndarray] = []  # truth − reference in FLY (3,), m
         self.est_errors: list[float] = []  # |estimate − reference| in FLY, m
         self.fly_t: list[float] = []
@@ -39,10 +40,13 @@ class Lockstep:
     def now(self) -> float:
         return self.k * DT
 
+    def comp_now(self) -> float:
+        return self.k * DT * self.rate
+
     def tick(self) -> None:
         self.proc.control_step()
         self.k += 1
-        self.comp.step(self.now())
+        self.comp.step(self.comp_now())
         ref = self.comp.reference
         if ref is not None and ref.kind is SetpointKind.TRAJECTORY and \
                 self.comp.phase is Phase.FLY:
@@ -65,8 +69,8 @@ class Lockstep:
         self.proc.close()
 
 
-def _fly(config: CompanionConfig) -> Lockstep:
-    ls = Lockstep(config)
+def _fly(config: CompanionConfig, comp_clock_rate: float = 1.0) -> Lockstep:
+    ls = Lockstep(config, comp_clock_rate)
     try:
         ls.run_until(lambda: ls.comp.phase is Phase.FLY, 30.0)
         tel = ls.proc.server.autopilot.telemetry(ls.proc.server.state)
@@ -118,6 +122,21 @@ def test_motor_mode_ndob_flies_the_helix_and_hands_back_to_hold():
 def test_attitude_mode_ndob_flies_the_helix_and_hands_back_to_hold():
     ls = _fly(CompanionConfig(mode="attitude", controller="ndob", duration_s=8.0))
     print("\nattitude/ndob:", _check_flight(ls, 0.5, 8.0))
+
+
+def test_an_autopilot_clock_slower_than_ours_is_followed():
+    # The autopilot's clock 1500 ppm slower than ours (a crystal's drift, 15× over): over the
+    # ~17 s run its samples' offset to our clock drifts by ~25 ms. The EKF runs at our time +
+    # the least-latency offset of the last 0.5–1 s, so it stays within the window's drift
+    # (≤ 1.5 ms) of the newest sample; an all-time offset would put it ~25 ms ahead.
+    drift = 1.5e-3
+    ls = _fly(CompanionConfig(mode="motors", controller="ndob", duration_s=8.0), 1.0 + drift)
+    print("\nmotors/ndob, autopilot clock 1500 ppm slow:", _check_flight(ls, 0.3, 8.0))
+    ekf = ls.comp.ekf
+    assert ekf is not None and ekf.n_att_rejected == 0 and ekf.n_pos_rejected == 0
+    newest_s = (ls.k - 1) * DT  # the plant's time at its last step, which the companion read
+    assert drift * newest_s > 0.02
+    assert 0.0 <= ekf.time_s - newest_s < drift * 1.0 + 1e-4, ekf.time_s - newest_s
 
 
 def test_config_and_cli_errors():
