@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from host_stalls import StallProbe, in_stall
 
 from mavlink_bridge.connection import TIMING_ENV
 from sitl_plant import flight
@@ -153,6 +154,8 @@ def main() -> int:
                     help="run the three processes under SCHED_FIFO at priority N")
     ap.add_argument("--direct", action="store_true",
                     help="the companion on the plant's onboard link (no bridge in its path)")
+    ap.add_argument("--no-stall-probe", action="store_true",
+                    help="without the host stall probes (host_stalls.py) beside the run")
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
     out = args.out or Path(tempfile.mkdtemp(prefix="realtime_loop_"))
@@ -172,6 +175,12 @@ def main() -> int:
     sampler.start()
     steal = StealSampler()
     steal.start()
+    # host stalls, seen by probes with no project code above the loop's priority (under
+    # SCHED_OTHER they would also see the loop's own long cycles: no attribution then)
+    probe = None
+    if args.rt_priority is not None and not args.no_stall_probe:
+        probe = StallProbe(priority=min(args.rt_priority + 10, 99))
+        probe.start()
     run = None
     try:
         run = flight.fly_mavlink(sc, "ndob", folder, realtime=True,
@@ -181,6 +190,10 @@ def main() -> int:
     finally:
         sampler.stop()
         steal.stop()
+        stalls = probe.stop() if probe is not None else None
+        if stalls is not None:
+            (folder / "host_stalls.csv").write_text(
+                "".join(f"{x.cpu},{x.due_s:.6f},{x.woke_s:.6f}\n" for x in stalls))
         flight._Processes.start = start  # type: ignore[method-assign]
         if old_env is None:
             del os.environ[TIMING_ENV]
@@ -224,6 +237,16 @@ def main() -> int:
     period = sc.control_dt_s
     gaps = np.diff(cw[:, 2])
     late_c = int(np.sum(gaps > 1.5 * period))
+    if stalls is not None:
+        # a dropped step: its command was due between the last step's sample and this step,
+        # or, in a burst of steps the plant runs to catch up after a stall, from a period
+        # before it; a late cycle: between the companion's last send and this one
+        hit = in_stall(stalls, np.minimum(st[:-1], st[1:] - period), st[1:])
+        drop_host = int(np.sum(hit[fresh == 0]))
+        chance = float(np.mean(hit)) * 100.0  # of every step: what chance alone attributes
+        late_i = np.nonzero(gaps > 1.5 * period)[0]
+        late_host = int(np.sum(in_stall(stalls, cw[late_i, 2], cw[late_i + 1, 2])))
+        win_stalls = [x for x in stalls if w0 <= x.due_s <= w1]
     cycle = cw[:, 3] * 1e6
     step_gap = np.diff(st) * 1e3
     cpu_c, rss_c = sampler.window("companion", w0, w1)
@@ -246,6 +269,12 @@ def main() -> int:
     print(f"steal time (the hypervisor ran something else on this VM's CPUs) in the window: "
           f"{steal.stolen_s(w0, w1) * 1e3:.0f} ms; dropped steps with steal in the 50 ms "
           f"before them: {in_steal} of {dropped}")
+    if stalls is not None:
+        print(f"host stalls (probes with no project code, one per CPU, SCHED_FIFO above the "
+              f"loop's, late > 1 ms) in the window: {len(win_stalls)}, longest "
+              f"{max((x.late_s for x in win_stalls), default=0.0) * 1e3:.1f} ms; dropped "
+              f"steps in one (or in the period after it): {drop_host} of {dropped} (of all "
+              f"steps: {chance:.1f} %); late companion cycles in one: {late_host} of {late_c}")
     print(f"plant step period (ms): p50 {pct(step_gap, 50):.3f}  p99 {pct(step_gap, 99):.3f}  "
           f"max {np.max(step_gap):.3f}")
     print(f"companion cycle (receive+decode, EKF, control, encode+send) (µs): "

@@ -59,6 +59,8 @@ def main() -> int:
         ("lockstep_timeline", []),
         ("realtime_loop", rt),
         ("realtime_loop", [*rt, "--direct"]),
+        ("host_stalls", [] if args.rt_priority is None
+         else ["--rt-priority", str(min(args.rt_priority + 10, 99))]),
     ]
     failed = []
     for name, extra in plan:
