@@ -106,6 +106,14 @@ class LinkSpec:
     stagger: bool = False  # the default streams one control step apart (ditto)
 
 
+# Real time, after a stall (this process or the host paused): the missed steps are made up,
+# so that the autopilot's clock keeps to the wall clock as PX4's does, but each at least
+# this many step periods after the last one's start, not back to back. A controller that
+# answers each sample within that much (a companion: ~0.3 ms, through the bridge p99 ~1.2 ms)
+# then misses none of them; back to back, every missed step but the last went out before
+# its command could come.
+CATCH_UP_GAP = 0.5
+
 # The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
 # step): their 50 Hz streams (GLOBAL_POSITION_INT on both, ATTITUDE and LOCAL_POSITION_NED on
 # the GCS link, ATTITUDE_QUATERNION and HIGHRES_IMU on the API link) then fall on different
@@ -207,6 +215,7 @@ class PlantProcess:
         self.peer_start_timeout_s = float(peer_start_timeout_s)
         self.peer_engaged = False  # the peer answered and is waited for each step
         self.peer_stalls = 0  # times the peer did not answer in time
+        self.catch_up_steps = 0  # real time: steps run late, CATCH_UP_GAP after the last (run)
         self.peer_reengaged = 0  # times a stalled peer answered again and was waited for again
         self._stalled_ns = -1  # ts1 of the tick the peer last failed to answer
         self._revived = False  # a stalled peer answered a tick sent after its stall
@@ -375,10 +384,19 @@ class PlantProcess:
             self.truth.close()
 
     def run(self, *, speed: float, lockstep: bool, duration_s: float | None,
-            stop: Callable[[], bool]) -> None:
+            stop: Callable[[], bool], clock: Callable[[], float] = time.monotonic,
+            sleep: Callable[[float], None] = time.sleep) -> None:
+        """Control steps until ``stop()`` or ``duration_s`` of simulation time: as fast as the
+        lockstep allows, or at ``speed`` × real time on ``clock`` (s, monotonic), waiting in
+        ``select`` on the links' sockets (in ``sleep`` where there are none). In real time
+        the simulation keeps to the wall clock's schedule; steps missed in a stall (this
+        process or the host paused) are made up at no more than twice the step rate
+        (:data:`CATCH_UP_GAP`), counted in :attr:`catch_up_steps`."""
         self._stop = stop
         dt = self.scenario.control_dt_s
-        wall0 = time.monotonic()
+        min_gap = CATCH_UP_GAP * dt / speed  # wall s from a step's start to the next's
+        wall0 = clock()
+        last = -math.inf  # wall time at the start of the last step
         t0 = self.sim.time_s
         while not stop():
             if duration_s is not None and self.sim.time_s - t0 >= duration_s - 1e-9:
@@ -386,8 +404,11 @@ class PlantProcess:
             if not lockstep:
                 # Wait (serving the sockets) until the wall clock reaches this step.
                 deadline = wall0 + (self.sim.time_s - t0 + dt) / speed
+                if deadline < last + min_gap:
+                    deadline = last + min_gap
+                    self.catch_up_steps += 1
                 while True:
-                    wait = deadline - time.monotonic()
+                    wait = deadline - clock()
                     if wait <= 0 or stop():
                         break
                     fds = self.filenos()
@@ -398,9 +419,10 @@ class PlantProcess:
                             # be by that step's own poll
                             self.server.poll_links(self.sim.time_s)
                     else:
-                        time.sleep(wait)
+                        sleep(wait)
                     if wait > dt:  # late data between steps is handled at the next step
                         break
+                last = clock()
             self.control_step()
 
 
@@ -516,6 +538,9 @@ def main(argv: list[str] | None = None) -> int:
         if sec.signing is not None or sec.allow_sources is not None:
             for link in proc.server.links:
                 proc.log(security_counters(f"sitl-plant: link {link.name}", link.conn.stats))
+        if proc.catch_up_steps:
+            proc.log(f"sitl-plant: {proc.catch_up_steps} step(s) made up after stalls, "
+                     f"each {CATCH_UP_GAP:g} period after the last")
         if proc.peer is not None:
             proc.log(f"sitl-plant: lockstep peer stalled {proc.peer_stalls} time(s), "
                      f"re-engaged {proc.peer_reengaged} time(s)")

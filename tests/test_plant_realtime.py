@@ -1,0 +1,93 @@
+"""The plant's real-time pacing (``PlantProcess.run`` without lockstep) on an injected clock:
+the wall clock's schedule is kept; steps missed in a stall are made up no faster than
+CATCH_UP_GAP periods apart, so that a controller has time to answer each."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mavlink_bridge.transport import MemoryTransport
+from sitl_plant.autopilot.geo import GeoPoint
+from sitl_plant.mav.process import CATCH_UP_GAP, PX4_HOME, LinkSpec, PlantProcess
+
+STEP_COST_S = 2e-4  # wall time each control step takes on the fake clock
+
+
+class FakeWall:
+    """A monotonic clock that moves only when the loop sleeps or a step runs."""
+
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+    def sleep(self, s: float) -> None:
+        assert s > 0.0
+        self.now_s += s
+
+
+def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1.0
+              ) -> tuple[PlantProcess, np.ndarray, float, float]:
+    """``n_steps`` real-time steps on a fake clock, step ``stall_at`` taking ``stall_s``
+    longer: (plant, wall time at the start of each step (s), period (wall s), start (s))."""
+    wall = FakeWall()
+    a, _b = MemoryTransport.pair(clock=wall)
+    logs: list[str] = []
+    proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
+                        home=GeoPoint(*PX4_HOME), transports={"onboard": a}, log=logs.append)
+    starts: list[float] = []
+    step = proc.control_step
+
+    def timed_step() -> None:
+        starts.append(wall())
+        step()
+        wall.now_s += STEP_COST_S + (stall_s if len(starts) == stall_at + 1 else 0.0)
+
+    proc.control_step = timed_step  # type: ignore[method-assign]
+    t_start = wall()
+    try:
+        proc.run(speed=speed, lockstep=False, duration_s=n_steps * proc.scenario.control_dt_s,
+                 stop=lambda: False, clock=wall, sleep=wall.sleep)
+    finally:
+        proc.close()
+    return proc, np.array(starts), proc.scenario.control_dt_s / speed, t_start
+
+
+@pytest.mark.parametrize("speed", [1.0, 4.0])
+def test_steps_missed_in_a_stall_are_made_up_half_a_period_apart(speed):
+    k, stall = 20, 7.5  # step k takes 7.5 periods more: the next 7 steps' deadlines pass
+    proc0, starts0, period, t0 = paced_run(k, 0.0, speed=speed)
+    grid = t0 + period * np.arange(1, starts0.size + 1)  # the wall clock's schedule
+    assert proc0.catch_up_steps == 0 and np.allclose(starts0, grid)
+    proc, starts, _, t1 = paced_run(k, stall * period, speed=speed)
+    assert t1 == t0
+    gaps = np.diff(starts)
+    # the stalled step's successor at once (its deadline long past), then every step
+    # CATCH_UP_GAP periods after the last until the schedule is reached again
+    assert gaps[k] == pytest.approx(stall * period + STEP_COST_S)
+    late = starts - grid
+    behind = np.nonzero(late > 1e-9)[0]
+    assert behind[0] == k + 1
+    assert np.allclose(gaps[k + 1:behind[-1]], CATCH_UP_GAP * period)
+    # the backlog shrinks by (1 − CATCH_UP_GAP) periods a step, from 6.5 periods + cost
+    n_catch = behind[-1] - behind[0]
+    assert n_catch == int(np.ceil((late[k + 1] / period) / (1 - CATCH_UP_GAP))) - 1
+    assert proc.catch_up_steps == n_catch  # (the first late step keeps its own deadline)
+    # on schedule again: the simulation is not behind the wall clock
+    assert np.allclose(starts[behind[-1] + 1:], grid[behind[-1] + 1:])
+    assert np.all(gaps >= CATCH_UP_GAP * period - 1e-12)
+
+
+def test_lateness_under_half_a_period_keeps_the_schedule():
+    k = 20
+    _, _, period, _ = paced_run(0, 0.0, n_steps=2)
+    proc, starts, _, t0 = paced_run(k, 1.25 * period)  # its successor 0.25 period late
+    grid = t0 + period * np.arange(1, starts.size + 1)
+    gaps = np.diff(starts)
+    assert gaps[k] == pytest.approx(1.25 * period + STEP_COST_S)
+    # 0.75 period (less the step's cost) to the next deadline: ≥ CATCH_UP_GAP, kept
+    assert gaps[k + 1] == pytest.approx(0.75 * period - STEP_COST_S)
+    assert proc.catch_up_steps == 0
+    assert np.allclose(np.delete(starts, k + 1), np.delete(grid, k + 1))
