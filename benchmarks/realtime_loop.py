@@ -154,6 +154,8 @@ def main() -> int:
                     help="run the three processes under SCHED_FIFO at priority N")
     ap.add_argument("--direct", action="store_true",
                     help="the companion on the plant's onboard link (no bridge in its path)")
+    ap.add_argument("--cpus", default=None, metavar="LIST",
+                    help="run the processes on these CPUs only (their --cpus), e.g. 1")
     ap.add_argument("--no-stall-probe", action="store_true",
                     help="without the host stall probes (host_stalls.py) beside the run")
     args = ap.parse_args()
@@ -184,7 +186,8 @@ def main() -> int:
     run = None
     try:
         run = flight.fly_mavlink(sc, "ndob", folder, realtime=True,
-                                 rt_priority=args.rt_priority, direct=args.direct)
+                                 rt_priority=args.rt_priority, cpus=args.cpus,
+                                 direct=args.direct)
     except flight.FlightError as exc:  # the timing rows are still worth reading
         print(f"the flight failed: {str(exc).splitlines()[0]}")
     finally:
@@ -255,7 +258,8 @@ def main() -> int:
     per10k = 10000.0 / max(n_steps, 1)
     print(f"{args.scenario}/ndob (motors) over MAVLink in real time, "
           f"{'companion on the plant directly' if args.direct else 'through the bridge'}"
-          f"{f', SCHED_FIFO {args.rt_priority}' if args.rt_priority else ''}; "
+          f"{f', SCHED_FIFO {args.rt_priority}' if args.rt_priority else ''}"
+          f"{f', on CPUs {args.cpus}' if args.cpus else ''}; "
           f"run folder {folder}")
     print(f"window {w1 - w0:.1f} s wall: {n_steps} plant steps, {cw.shape[0]} companion "
           f"setpoints, {lr.size} matched")

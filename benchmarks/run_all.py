@@ -59,6 +59,10 @@ def main() -> int:
         ("lockstep_timeline", []),
         ("realtime_loop", rt),
         ("realtime_loop", [*rt, "--direct"]),
+        # the three processes on one CPU: a stall of that CPU stops them all, which the
+        # plant's catch-up absorbs; on two, a stall of the companion's alone drops steps
+        ("realtime_loop", [*rt, "--cpus", "1"]),
+        ("realtime_loop", [*rt, "--direct", "--cpus", "1"]),
         ("host_stalls", [] if args.rt_priority is None
          else ["--rt-priority", str(min(args.rt_priority + 10, 99))]),
     ]

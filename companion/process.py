@@ -961,7 +961,8 @@ def main(argv: list[str] | None = None) -> int:
         transport = open_transport(args.connect)
         try:
             # last: a refusal leaves nothing open
-            sched = apply_rt_priority(args.rt_priority, lockstep=args.lockstep)
+            sched = apply_rt_priority(args.rt_priority, lockstep=args.lockstep,
+                                      cpus=args.cpus)
         except ConfigError:
             transport.close()
             raise

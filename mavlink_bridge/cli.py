@@ -297,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         router = Router(conns, dedup_window_s=args.dedup_window_ms * 1e-3,
                         unknown_target=args.unknown_target, clock=clock,
                         urls={s.name: s.url for s in specs})
-        sched = apply_rt_priority(args.rt_priority)  # last: a refusal leaves nothing changed
+        # last: a refusal leaves nothing changed
+        sched = apply_rt_priority(args.rt_priority, cpus=args.cpus)
     except (ConfigError, TransportError) as exc:
         for t in transports:
             t.close()

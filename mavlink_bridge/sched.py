@@ -19,18 +19,55 @@ RT_PRIORITY_MIN, RT_PRIORITY_MAX = 1, 99
 
 
 def add_rt_arguments(p: argparse.ArgumentParser) -> None:
-    """``--rt-priority N``: run under SCHED_FIFO at priority N (1–99; default: not)."""
+    """``--rt-priority N``: run under SCHED_FIFO at priority N (1–99; default: not);
+    ``--cpus LIST``: run on these CPUs only (default: any)."""
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run under SCHED_FIFO at priority N (1-99), as PX4 does on Linux; "
                         "needs root or CAP_SYS_NICE (default: normal scheduling)")
+    p.add_argument("--cpus", type=parse_cpus, default=None, metavar="LIST",
+                   help="run on these CPUs only, e.g. 1 or 0,2-3 (as taskset -c; default: "
+                        "any)")
 
 
-def apply_rt_priority(priority: int | None, *, lockstep: bool = False) -> str:
+def parse_cpus(text: str) -> frozenset[int]:
+    """A CPU list as ``taskset -c`` takes it ("1", "0,2-3") → the CPU numbers;
+    argparse.ArgumentTypeError (a usage error) for anything else."""
+    cpus: set[int] = set()
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise argparse.ArgumentTypeError(f"CPU list {text!r}: expected numbers and "
+                                             "ranges, e.g. 0,2-3")
+        a, b = int(lo), int(hi) if sep else int(lo)
+        if b < a:
+            raise argparse.ArgumentTypeError(f"CPU list {text!r}: range {part!r} runs "
+                                             "backwards")
+        cpus.update(range(a, b + 1))
+    return frozenset(cpus)
+
+
+def apply_rt_priority(priority: int | None, *, lockstep: bool = False,
+                      cpus: frozenset[int] | None = None) -> str:
     """Switch this process to SCHED_FIFO at ``priority`` (None: nothing), with the CPU latency
     request; ``lockstep`` (a process stepped in turn with another) holds that request under
-    normal scheduling too: each step hands over between processes. Returns a short
-    description for the start-up log line. Raises ConfigError (out of range, not permitted,
-    not supported here) and changes nothing then."""
+    normal scheduling too: each step hands over between processes. ``cpus``: run on those
+    CPUs only (``--cpus``). Returns a short description for the start-up log line. Raises
+    ConfigError (out of range, not permitted, not supported here) and changes nothing
+    then."""
+    if cpus is not None:
+        if not hasattr(os, "sched_setaffinity"):
+            raise ConfigError("--cpus: CPU affinity is not available on this system")
+        allowed = os.sched_getaffinity(0)
+        if not cpus or not cpus <= allowed:
+            raise ConfigError(f"--cpus {_cpu_text(cpus)}: this process may run on CPUs "
+                              f"{_cpu_text(allowed)} only")
+        os.sched_setaffinity(0, cpus)
+        try:
+            sched = apply_rt_priority(priority, lockstep=lockstep)
+        except ConfigError:
+            os.sched_setaffinity(0, allowed)  # a refusal changes nothing
+            raise
+        return f"{sched}, CPUs {_cpu_text(cpus)}"
     if priority is None:
         return "normal scheduling" + (", " + hold_cpu_latency() if lockstep else "")
     if isinstance(priority, bool) or not RT_PRIORITY_MIN <= priority <= RT_PRIORITY_MAX:
@@ -46,6 +83,10 @@ def apply_rt_priority(priority: int | None, *, lockstep: bool = False) -> str:
     except OSError as exc:
         raise ConfigError(f"--rt-priority {priority}: {exc.strerror}") from None
     return f"SCHED_FIFO priority {priority}, " + hold_cpu_latency()
+
+
+def _cpu_text(cpus: frozenset[int] | set[int]) -> str:
+    return ",".join(str(c) for c in sorted(cpus)) or "none"
 
 
 _qos_fd: int | None = None  # held open for the process's life: the request lasts while open

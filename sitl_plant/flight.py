@@ -181,7 +181,8 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
                 gcs_url: str | None = None,
                 link: LinkImpairment | None = None, link_direction: str = "both",
                 link_seed: int = 1, companion_args: tuple[str, ...] = (),
-                rt_priority: int | None = None, direct: bool = False) -> MavlinkRun:
+                rt_priority: int | None = None, cpus: str | None = None,
+                direct: bool = False) -> MavlinkRun:
     """Fly ``scenario`` with ``controller`` through the three processes; the run folder
     ``folder`` gets every process's log, the .tlog, the truth and companion CSVs.
     ``link``: loss, duplicates, reordering, latency and jitter the bridge injects on the
@@ -189,7 +190,8 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
     :func:`link_impairment_args`); wall-clock delays act in simulated time only with
     ``realtime``. ``companion_args``: extra ``companion`` options (e.g. its link
     health thresholds). ``rt_priority``: the three processes under SCHED_FIFO at this
-    priority (``--rt-priority``; needs root or CAP_SYS_NICE). ``direct``: the companion on the
+    priority (``--rt-priority``; needs root or CAP_SYS_NICE); ``cpus``: all of them on these
+    CPUs only (``--cpus``, e.g. "1"). ``direct``: the companion on the
     plant's onboard link itself, as PX4 SITL serves MAVSDK on its own MAVLink instance (udp
     14540), with no bridge in its path; a ground station (``gcs_url``) gets the plant's GCS
     link. No link impairment then (the bridge injects it)."""
@@ -248,6 +250,9 @@ def fly_mavlink(scenario: Scenario, controller: str, folder: Path, *, mode: str 
     if rt_priority is not None:
         for cmd in (plant, bridge, comp):
             cmd += ["--rt-priority", str(rt_priority)]
+    if cpus is not None:
+        for cmd in (plant, bridge, comp):
+            cmd += ["--cpus", cpus]
     servers = ("plant",) if direct else ("plant", "bridge")
     procs = _Processes(folder)
     if timeout_s is None:

@@ -508,7 +508,8 @@ def main(argv: list[str] | None = None) -> int:
                             log_thread=not args.lockstep)
         try:
             # last: a refusal leaves nothing open
-            sched = apply_rt_priority(args.rt_priority, lockstep=args.lockstep)
+            sched = apply_rt_priority(args.rt_priority, lockstep=args.lockstep,
+                                      cpus=args.cpus)
         except ConfigError:
             proc.close()
             raise
