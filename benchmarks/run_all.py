@@ -69,7 +69,7 @@ def main() -> int:
     failed = []
     for name, extra in plan:
         tags = "".join("_" + a.lstrip("-") for a in extra
-                       if a in ("--direct", "--all-streams", "--alone", "--wait-us"))
+                       if a in ("--direct", "--all-streams", "--alone", "--wait-us", "--cpus"))
         path = out / f"{name}{tags}.txt"
         cmd = [sys.executable, str(HERE / f"{name}.py"), *extra]
         print(f"\n=== {name}: {' '.join(cmd[1:])} (load {_load()})", flush=True)
