@@ -1,6 +1,7 @@
 """The plant's real-time pacing (``PlantProcess.run`` without lockstep) on an injected clock:
-the wall clock's schedule is kept; steps missed in a stall are made up no faster than
-CATCH_UP_GAP periods apart, so that a controller has time to answer each."""
+the wall clock's schedule is kept; steps missed in a stall are made up, each starting
+CATCH_UP_GAP periods after the last one ended, so that a controller has time to answer
+each."""
 
 from __future__ import annotations
 
@@ -17,22 +18,27 @@ STEP_COST_S = 2e-4  # wall time each control step takes on the fake clock
 class FakeWall:
     """A monotonic clock that moves only when the loop sleeps or a step runs."""
 
-    def __init__(self) -> None:
+    def __init__(self, oversleep: tuple[int, float] = (-1, 0.0)) -> None:
         self.now_s = 100.0
+        self.n_sleeps = 0
+        self.oversleep = oversleep  # (the sleep call, from 0, that lasts longer, by s)
 
     def __call__(self) -> float:
         return self.now_s
 
     def sleep(self, s: float) -> None:
         assert s > 0.0
-        self.now_s += s
+        self.now_s += s + (self.oversleep[1] if self.n_sleeps == self.oversleep[0] else 0.0)
+        self.n_sleeps += 1
 
 
-def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1.0
+def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1.0,
+              oversleep: tuple[int, float] = (-1, 0.0)
               ) -> tuple[PlantProcess, np.ndarray, float, float]:
     """``n_steps`` real-time steps on a fake clock, step ``stall_at`` taking ``stall_s``
-    longer: (plant, wall time at the start of each step (s), period (wall s), start (s))."""
-    wall = FakeWall()
+    longer, the sleep before step ``oversleep[0]`` lasting ``oversleep[1]`` s longer:
+    (plant, wall time at the start of each step (s), period (wall s), start (s))."""
+    wall = FakeWall(oversleep)
     a, _b = MemoryTransport.pair(clock=wall)
     logs: list[str] = []
     proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
@@ -56,38 +62,40 @@ def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1
 
 
 @pytest.mark.parametrize("speed", [1.0, 4.0])
-def test_steps_missed_in_a_stall_are_made_up_half_a_period_apart(speed):
-    k, stall = 20, 7.5  # step k takes 7.5 periods more: the next 7 steps' deadlines pass
+def test_steps_missed_in_a_stall_are_made_up_half_a_period_after_the_last(speed):
+    k, stall = 20, 7.3  # step k takes 7.3 periods more: the next 7 steps' deadlines pass
     proc0, starts0, period, t0 = paced_run(k, 0.0, speed=speed)
     grid = t0 + period * np.arange(1, starts0.size + 1)  # the wall clock's schedule
     assert proc0.catch_up_steps == 0 and np.allclose(starts0, grid)
     proc, starts, _, t1 = paced_run(k, stall * period, speed=speed)
     assert t1 == t0
     gaps = np.diff(starts)
-    # the stalled step's successor at once (its deadline long past), then every step
-    # CATCH_UP_GAP periods after the last until the schedule is reached again
-    assert gaps[k] == pytest.approx(stall * period + STEP_COST_S)
+    # the stalled step's successor CATCH_UP_GAP periods after the stalled step ended (its
+    # own deadline long past), and so every step until the schedule is reached again
+    gap = CATCH_UP_GAP * period + STEP_COST_S  # start to start while catching up
+    assert gaps[k] == pytest.approx(stall * period + gap)
     late = starts - grid
     behind = np.nonzero(late > 1e-9)[0]
     assert behind[0] == k + 1
-    assert np.allclose(gaps[k + 1:behind[-1]], CATCH_UP_GAP * period)
-    # the backlog shrinks by (1 − CATCH_UP_GAP) periods a step, from 6.5 periods + cost
-    n_catch = behind[-1] - behind[0]
-    assert n_catch == int(np.ceil((late[k + 1] / period) / (1 - CATCH_UP_GAP))) - 1
-    assert proc.catch_up_steps == n_catch  # (the first late step keeps its own deadline)
+    assert np.allclose(gaps[k + 1:behind[-1]], gap)
+    # the backlog shrinks by period − gap a step, from 6.3 periods + the gap
+    n_catch = behind[-1] - behind[0] + 1
+    assert n_catch == int(np.ceil(late[k + 1] / (period - gap)))
+    assert proc.catch_up_steps == n_catch
     # on schedule again: the simulation is not behind the wall clock
     assert np.allclose(starts[behind[-1] + 1:], grid[behind[-1] + 1:])
-    assert np.all(gaps >= CATCH_UP_GAP * period - 1e-12)
+    assert np.all(gaps - STEP_COST_S >= CATCH_UP_GAP * period - 1e-12)
 
 
-def test_lateness_under_half_a_period_keeps_the_schedule():
+def test_a_wake_late_by_under_half_a_period_keeps_the_schedule():
     k = 20
     _, _, period, _ = paced_run(0, 0.0, n_steps=2)
-    proc, starts, _, t0 = paced_run(k, 1.25 * period)  # its successor 0.25 period late
+    proc, starts, _, t0 = paced_run(0, 0.0, oversleep=(k, 0.3 * period))
     grid = t0 + period * np.arange(1, starts.size + 1)
     gaps = np.diff(starts)
-    assert gaps[k] == pytest.approx(1.25 * period + STEP_COST_S)
-    # 0.75 period (less the step's cost) to the next deadline: ≥ CATCH_UP_GAP, kept
-    assert gaps[k + 1] == pytest.approx(0.75 * period - STEP_COST_S)
+    # step k woke 0.3 period late; from its end, 0.7 period less its cost to the next
+    # deadline, over CATCH_UP_GAP: the schedule is kept
+    assert gaps[k - 1] == pytest.approx(1.3 * period)
+    assert gaps[k] == pytest.approx(0.7 * period)
     assert proc.catch_up_steps == 0
-    assert np.allclose(np.delete(starts, k + 1), np.delete(grid, k + 1))
+    assert np.allclose(np.delete(starts, k), np.delete(grid, k))

@@ -107,11 +107,11 @@ class LinkSpec:
 
 
 # Real time, after a stall (this process or the host paused): the missed steps are made up,
-# so that the autopilot's clock keeps to the wall clock as PX4's does, but each at least
-# this many step periods after the last one's start, not back to back. A controller that
-# answers each sample within that much (a companion: ~0.3 ms, through the bridge p99 ~1.2 ms)
-# then misses none of them; back to back, every missed step but the last went out before
-# its command could come.
+# so that the autopilot's clock keeps to the wall clock as PX4's does, but each step reads
+# its inputs at least this many step periods after the last one's telemetry went out, not
+# back to back. A controller that answers each sample within that much (a companion:
+# ~0.3 ms, through the bridge p99 ~1.2 ms) then misses none of them; back to back, every
+# missed step but the last read its inputs before its command could come.
 CATCH_UP_GAP = 0.5
 
 # The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
@@ -390,13 +390,13 @@ class PlantProcess:
         lockstep allows, or at ``speed`` × real time on ``clock`` (s, monotonic), waiting in
         ``select`` on the links' sockets (in ``sleep`` where there are none). In real time
         the simulation keeps to the wall clock's schedule; steps missed in a stall (this
-        process or the host paused) are made up at no more than twice the step rate
-        (:data:`CATCH_UP_GAP`), counted in :attr:`catch_up_steps`."""
+        process or the host paused) are made up, each starting :data:`CATCH_UP_GAP` periods
+        after the last one ended, counted in :attr:`catch_up_steps`."""
         self._stop = stop
         dt = self.scenario.control_dt_s
-        min_gap = CATCH_UP_GAP * dt / speed  # wall s from a step's start to the next's
+        min_gap = CATCH_UP_GAP * dt / speed  # wall s from a step's end to the next's start
         wall0 = clock()
-        last = -math.inf  # wall time at the start of the last step
+        last = -math.inf  # wall time at the end of the last step
         t0 = self.sim.time_s
         while not stop():
             if duration_s is not None and self.sim.time_s - t0 >= duration_s - 1e-9:
@@ -422,8 +422,9 @@ class PlantProcess:
                         sleep(wait)
                     if wait > dt:  # late data between steps is handled at the next step
                         break
-                last = clock()
             self.control_step()
+            if not lockstep:
+                last = clock()  # the step's telemetry is out: the controller's time begins
 
 
 def _home(text: str) -> GeoPoint:
@@ -541,7 +542,7 @@ def main(argv: list[str] | None = None) -> int:
                 proc.log(security_counters(f"sitl-plant: link {link.name}", link.conn.stats))
         if proc.catch_up_steps:
             proc.log(f"sitl-plant: {proc.catch_up_steps} step(s) made up after stalls, "
-                     f"each {CATCH_UP_GAP:g} period after the last")
+                     f"each {CATCH_UP_GAP:g} period after the last one's telemetry")
         if proc.peer is not None:
             proc.log(f"sitl-plant: lockstep peer stalled {proc.peer_stalls} time(s), "
                      f"re-engaged {proc.peer_reengaged} time(s)")
