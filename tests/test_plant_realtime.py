@@ -97,5 +97,21 @@ def test_a_wake_late_by_under_half_a_period_keeps_the_schedule():
     # deadline, over CATCH_UP_GAP: the schedule is kept
     assert gaps[k - 1] == pytest.approx(1.3 * period)
     assert gaps[k] == pytest.approx(0.7 * period)
-    assert proc.catch_up_steps == 0
+    assert proc.catch_up_steps == 0 and proc.late_wakes == 0
     assert np.allclose(np.delete(starts, k), np.delete(grid, k))
+
+
+def test_a_wake_late_by_over_half_a_period_gives_the_controller_that_much_more():
+    # the stall came while the plant waited: the controller, paused as well, may have been
+    # in the middle of its answer; the step waits CATCH_UP_GAP periods more after waking
+    k = 20
+    _, _, period, _ = paced_run(0, 0.0, n_steps=2)
+    proc, starts, _, t0 = paced_run(0, 0.0, oversleep=(k, 2.7 * period))
+    grid = t0 + period * np.arange(1, starts.size + 1)
+    assert proc.late_wakes == 1
+    assert starts[k] - grid[k] == pytest.approx((2.7 + CATCH_UP_GAP) * period)
+    gaps = np.diff(starts)
+    assert np.all(gaps - STEP_COST_S >= CATCH_UP_GAP * period - 1e-12)
+    assert proc.catch_up_steps > 0
+    assert np.allclose(starts[-5:], grid[-5:])  # the schedule reached again
+    assert np.allclose(starts[:k], grid[:k])

@@ -109,9 +109,11 @@ class LinkSpec:
 # Real time, after a stall (this process or the host paused): the missed steps are made up,
 # so that the autopilot's clock keeps to the wall clock as PX4's does, but each step reads
 # its inputs at least this many step periods after the last one's telemetry went out, not
-# back to back. A controller that answers each sample within that much (a companion:
-# ~0.3 ms, through the bridge p99 ~1.2 ms) then misses none of them; back to back, every
-# missed step but the last read its inputs before its command could come.
+# back to back; and a wait for a step that ends more than that late (the stall came while
+# the plant waited) is followed by that much more, since the controller was paused as well,
+# perhaps in the middle of its answer. A controller that answers each sample within that
+# much (a companion: ~0.3 ms, through the bridge p99 ~1.2 ms) then misses none of them;
+# back to back, every missed step but the last read its inputs before its command came.
 CATCH_UP_GAP = 0.5
 
 # The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
@@ -216,6 +218,7 @@ class PlantProcess:
         self.peer_engaged = False  # the peer answered and is waited for each step
         self.peer_stalls = 0  # times the peer did not answer in time
         self.catch_up_steps = 0  # real time: steps run late, CATCH_UP_GAP after the last (run)
+        self.late_wakes = 0  # real time: waits that ended over CATCH_UP_GAP late (run)
         self.peer_reengaged = 0  # times a stalled peer answered again and was waited for again
         self._stalled_ns = -1  # ts1 of the tick the peer last failed to answer
         self._revived = False  # a stalled peer answered a tick sent after its stall
@@ -280,6 +283,27 @@ class PlantProcess:
             # (functions of time), while the peer steps
             self._ahead = srv.autopilot.estimate_ahead(srv.state, self.pending, self.sim.time_s)
             self.sim.external_ahead(self.every)
+
+    def _wait_until(self, deadline: float, dt: float, clock: Callable[[], float],
+                    sleep: Callable[[float], None]) -> float:
+        """Serve the sockets until ``clock()`` reaches ``deadline`` (or ``stop()``, or data
+        came in a wait longer than ``dt``). Returns how late it returned (s; ≤ 0 early)."""
+        while True:
+            wait = deadline - clock()
+            if wait <= 0 or self._stop():
+                break
+            fds = self.filenos()
+            if fds:
+                if select.select(fds, [], [], wait)[0]:
+                    # read now (else select returns at once until the deadline: a spinning
+                    # loop); handled at the coming step's time, as it would be by that
+                    # step's own poll
+                    self.server.poll_links(self.sim.time_s)
+            else:
+                sleep(wait)
+            if wait > dt:  # late data between steps is handled at the next step
+                break
+        return clock() - deadline
 
     def _tick_at(self, t: float) -> Callable[[], None]:
         def tick() -> None:
@@ -391,7 +415,8 @@ class PlantProcess:
         ``select`` on the links' sockets (in ``sleep`` where there are none). In real time
         the simulation keeps to the wall clock's schedule; steps missed in a stall (this
         process or the host paused) are made up, each starting :data:`CATCH_UP_GAP` periods
-        after the last one ended, counted in :attr:`catch_up_steps`."""
+        after the last one ended (:attr:`catch_up_steps`), and a wait that ends more than
+        that late is followed by that much more (:attr:`late_wakes`)."""
         self._stop = stop
         dt = self.scenario.control_dt_s
         min_gap = CATCH_UP_GAP * dt / speed  # wall s from a step's end to the next's start
@@ -407,21 +432,12 @@ class PlantProcess:
                 if deadline < last + min_gap:
                     deadline = last + min_gap
                     self.catch_up_steps += 1
-                while True:
-                    wait = deadline - clock()
-                    if wait <= 0 or stop():
-                        break
-                    fds = self.filenos()
-                    if fds:
-                        if select.select(fds, [], [], wait)[0]:
-                            # read now (else select returns at once until the deadline: a
-                            # spinning loop); handled at the coming step's time, as it would
-                            # be by that step's own poll
-                            self.server.poll_links(self.sim.time_s)
-                    else:
-                        sleep(wait)
-                    if wait > dt:  # late data between steps is handled at the next step
-                        break
+                late = self._wait_until(deadline, dt, clock, sleep)
+                if late > min_gap:
+                    # Woken that late: a stall, which may have paused the controller too,
+                    # in the middle of its answer: it gets the same time after it.
+                    self.late_wakes += 1
+                    self._wait_until(clock() + min_gap, dt, clock, sleep)
             self.control_step()
             if not lockstep:
                 last = clock()  # the step's telemetry is out: the controller's time begins
@@ -540,9 +556,9 @@ def main(argv: list[str] | None = None) -> int:
         if sec.signing is not None or sec.allow_sources is not None:
             for link in proc.server.links:
                 proc.log(security_counters(f"sitl-plant: link {link.name}", link.conn.stats))
-        if proc.catch_up_steps:
-            proc.log(f"sitl-plant: {proc.catch_up_steps} step(s) made up after stalls, "
-                     f"each {CATCH_UP_GAP:g} period after the last one's telemetry")
+        if proc.catch_up_steps or proc.late_wakes:
+            proc.log(f"sitl-plant: {proc.late_wakes} stall(s) (woken over {CATCH_UP_GAP:g} "
+                     f"period late), {proc.catch_up_steps} step(s) made up after them")
         if proc.peer is not None:
             proc.log(f"sitl-plant: lockstep peer stalled {proc.peer_stalls} time(s), "
                      f"re-engaged {proc.peer_reengaged} time(s)")
