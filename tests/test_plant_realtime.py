@@ -5,6 +5,8 @@ each."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -22,21 +24,29 @@ class FakeWall:
         self.now_s = 100.0
         self.n_sleeps = 0
         self.oversleep = oversleep  # (the sleep call, from 0, that lasts longer, by s)
+        self.answer_at_s = float("inf")  # when the controller's next setpoint comes
+        self.on_answer: Callable[[], None] = lambda: None
 
     def __call__(self) -> float:
         return self.now_s
 
     def sleep(self, s: float) -> None:
         assert s > 0.0
+        if self.answer_at_s <= self.now_s + s:  # woken by the setpoint's arrival
+            self.now_s = self.answer_at_s
+            self.answer_at_s = float("inf")
+            self.on_answer()
+            return
         self.now_s += s + (self.oversleep[1] if self.n_sleeps == self.oversleep[0] else 0.0)
         self.n_sleeps += 1
 
 
 def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1.0,
-              oversleep: tuple[int, float] = (-1, 0.0)
+              oversleep: tuple[int, float] = (-1, 0.0), answer_s: float | None = None
               ) -> tuple[PlantProcess, np.ndarray, float, float]:
     """``n_steps`` real-time steps on a fake clock, step ``stall_at`` taking ``stall_s``
-    longer, the sleep before step ``oversleep[0]`` lasting ``oversleep[1]`` s longer:
+    longer, the sleep before step ``oversleep[0]`` lasting ``oversleep[1]`` s longer; with
+    ``answer_s``, a controller's setpoint taken ``answer_s`` after each step's end:
     (plant, wall time at the start of each step (s), period (wall s), start (s))."""
     wall = FakeWall(oversleep)
     a, _b = MemoryTransport.pair(clock=wall)
@@ -50,6 +60,13 @@ def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1
         starts.append(wall())
         step()
         wall.now_s += STEP_COST_S + (stall_s if len(starts) == stall_at + 1 else 0.0)
+        if answer_s is not None:
+            wall.answer_at_s = wall.now_s + answer_s
+
+    def answer() -> None:
+        proc.server.offboard_setpoints += 1  # (what _offboard counts for a setpoint taken)
+
+    wall.on_answer = answer
 
     proc.control_step = timed_step  # type: ignore[method-assign]
     t_start = wall()
@@ -115,3 +132,21 @@ def test_a_wake_late_by_over_half_a_period_gives_the_controller_that_much_more()
     assert proc.catch_up_steps > 0
     assert np.allclose(starts[-5:], grid[-5:])  # the schedule reached again
     assert np.allclose(starts[:k], grid[:k])
+
+
+def test_a_made_up_step_starts_when_the_answer_to_the_last_has_come():
+    k, stall = 20, 7.3
+    _, _, period, _ = paced_run(0, 0.0, n_steps=2)
+    answer = 0.1 * period  # the controller's answer, after each step's telemetry
+    proc, starts, _, t0 = paced_run(k, stall * period, answer_s=answer)
+    grid = t0 + period * np.arange(1, starts.size + 1)
+    gaps = np.diff(starts)
+    late = starts - grid
+    behind = np.nonzero(late > 1e-9)[0]
+    # while behind, every step starts as the answer to the last one comes
+    assert np.allclose(gaps[k + 1:behind[-1]], STEP_COST_S + answer)
+    # out of the stall: the answers do not hurry a step that is on time
+    assert np.allclose(starts[:k + 1], grid[:k + 1])
+    assert np.allclose(starts[behind[-1] + 1:], grid[behind[-1] + 1:])
+    # (and the step that reaches the schedule again: its time came before the answer)
+    assert proc.catch_up_steps == behind.size + 1

@@ -107,13 +107,15 @@ class LinkSpec:
 
 
 # Real time, after a stall (this process or the host paused): the missed steps are made up,
-# so that the autopilot's clock keeps to the wall clock as PX4's does, but each step reads
-# its inputs at least this many step periods after the last one's telemetry went out, not
-# back to back; and a wait for a step that ends more than that late (the stall came while
-# the plant waited) is followed by that much more, since the controller was paused as well,
-# perhaps in the middle of its answer. A controller that answers each sample within that
-# much (a companion: ~0.3 ms, through the bridge p99 ~1.2 ms) then misses none of them;
-# back to back, every missed step but the last read its inputs before its command came.
+# so that the autopilot's clock keeps to the wall clock as PX4's does, but not back to back:
+# each reads its inputs once the answer to the last one's telemetry (an offboard setpoint)
+# has come, or this many step periods after that telemetry went out; and a wait for a step
+# that ends more than that late (the stall came while the plant waited) is followed by the
+# same wait, since the controller was paused as well, perhaps in the middle of its answer.
+# A controller that answers each sample within that much (a companion: ~0.3 ms, through the
+# bridge p99 ~1.2 ms) then misses none of them, and the backlog goes at the pace of its
+# answers; back to back, every missed step but the last read its inputs before its command
+# came.
 CATCH_UP_GAP = 0.5
 
 # The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
@@ -285,10 +287,18 @@ class PlantProcess:
             self.sim.external_ahead(self.every)
 
     def _wait_until(self, deadline: float, dt: float, clock: Callable[[], float],
-                    sleep: Callable[[float], None]) -> float:
+                    sleep: Callable[[float], None],
+                    answer_after: tuple[int, float] | None = None) -> float:
         """Serve the sockets until ``clock()`` reaches ``deadline`` (or ``stop()``, or data
-        came in a wait longer than ``dt``). Returns how late it returned (s; ≤ 0 early)."""
+        came in a wait longer than ``dt``); ``answer_after`` (n, t): or, from time t on, once
+        the server has taken more than n offboard setpoints. Returns how late it returned
+        (s, against ``deadline``; < 0 early)."""
+        srv = self.server
+        target = deadline
         while True:
+            if answer_after is not None and srv.offboard_setpoints > answer_after[0]:
+                deadline = min(deadline, answer_after[1])  # the answer is in
+                answer_after = None
             wait = deadline - clock()
             if wait <= 0 or self._stop():
                 break
@@ -303,7 +313,7 @@ class PlantProcess:
                 sleep(wait)
             if wait > dt:  # late data between steps is handled at the next step
                 break
-        return clock() - deadline
+        return clock() - target
 
     def _tick_at(self, t: float) -> Callable[[], None]:
         def tick() -> None:
@@ -414,14 +424,16 @@ class PlantProcess:
         lockstep allows, or at ``speed`` × real time on ``clock`` (s, monotonic), waiting in
         ``select`` on the links' sockets (in ``sleep`` where there are none). In real time
         the simulation keeps to the wall clock's schedule; steps missed in a stall (this
-        process or the host paused) are made up, each starting :data:`CATCH_UP_GAP` periods
-        after the last one ended (:attr:`catch_up_steps`), and a wait that ends more than
-        that late is followed by that much more (:attr:`late_wakes`)."""
+        process or the host paused) are made up, each starting when an offboard setpoint
+        has come since the last one ended, or :data:`CATCH_UP_GAP` periods after it
+        (:attr:`catch_up_steps`); a wait that ends more than that late is followed by the
+        same wait (:attr:`late_wakes`)."""
         self._stop = stop
         dt = self.scenario.control_dt_s
         min_gap = CATCH_UP_GAP * dt / speed  # wall s from a step's end to the next's start
         wall0 = clock()
         last = -math.inf  # wall time at the end of the last step
+        n_sp = 0  # offboard setpoints taken by then
         t0 = self.sim.time_s
         while not stop():
             if duration_s is not None and self.sim.time_s - t0 >= duration_s - 1e-9:
@@ -430,17 +442,23 @@ class PlantProcess:
                 # Wait (serving the sockets) until the wall clock reaches this step.
                 deadline = wall0 + (self.sim.time_s - t0 + dt) / speed
                 if deadline < last + min_gap:
-                    deadline = last + min_gap
+                    # making up for a stall: from its time on, the step waits for the answer
+                    # to the last one (a setpoint), or min_gap from the last one's end
                     self.catch_up_steps += 1
-                late = self._wait_until(deadline, dt, clock, sleep)
+                    late = self._wait_until(last + min_gap, dt, clock, sleep,
+                                            answer_after=(n_sp, deadline))
+                else:
+                    late = self._wait_until(deadline, dt, clock, sleep)
                 if late > min_gap:
                     # Woken that late: a stall, which may have paused the controller too,
                     # in the middle of its answer: it gets the same time after it.
                     self.late_wakes += 1
-                    self._wait_until(clock() + min_gap, dt, clock, sleep)
+                    self._wait_until(clock() + min_gap, dt, clock, sleep,
+                                     answer_after=(n_sp, -math.inf))
             self.control_step()
             if not lockstep:
                 last = clock()  # the step's telemetry is out: the controller's time begins
+                n_sp = self.server.offboard_setpoints
 
 
 def _home(text: str) -> GeoPoint:

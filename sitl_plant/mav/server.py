@@ -201,6 +201,7 @@ class AutopilotServer:
         # TIMESYNC answers received (sysid, compid, ts1 ns, link name), for the lockstep peer
         # logic of the process; it clears the list.
         self.timesync_replies: list[tuple[int, int, int, str]] = []
+        self.offboard_setpoints = 0  # offboard setpoints taken (the real-time catch-up)
         # benchmarks/realtime_loop.py only (NDOB_TIMING_DIR set): "p" rows (sim time, ATTITUDE
         # time_boot_ms or -1, monotonic wall time after the step's telemetry went out) and
         # "c" rows (sim time, frame seq, monotonic wall time an offboard setpoint was read)
@@ -311,6 +312,7 @@ class AutopilotServer:
                 target = _offboard_target(msg, lambda: self.autopilot.telemetry(self.state))
                 if target is not None:
                     self.state = self.autopilot.set_offboard(self.state, target, t_s=now_s)
+                    self.offboard_setpoints += 1
             except ValueError as exc:
                 link.stats["rejected"] += 1
                 self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
