@@ -12,7 +12,13 @@ import pytest
 
 from mavlink_bridge.transport import MemoryTransport
 from sitl_plant.autopilot.geo import GeoPoint
-from sitl_plant.mav.process import CATCH_UP_GAP, PX4_HOME, LinkSpec, PlantProcess
+from sitl_plant.mav.process import (
+    CATCH_UP_BACKLOG,
+    CATCH_UP_GAP,
+    PX4_HOME,
+    LinkSpec,
+    PlantProcess,
+)
 
 STEP_COST_S = 2e-4  # wall time each control step takes on the fake clock
 
@@ -80,7 +86,7 @@ def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1
 
 @pytest.mark.parametrize("speed", [1.0, 4.0])
 def test_steps_missed_in_a_stall_are_made_up_half_a_period_after_the_last(speed):
-    k, stall = 20, 7.3  # step k takes 7.3 periods more: the next 7 steps' deadlines pass
+    k, stall = 20, 2.3  # step k takes 2.3 periods more: the next 2 steps' deadlines pass
     proc0, starts0, period, t0 = paced_run(k, 0.0, speed=speed)
     grid = t0 + period * np.arange(1, starts0.size + 1)  # the wall clock's schedule
     assert proc0.catch_up_steps == 0 and np.allclose(starts0, grid)
@@ -95,7 +101,7 @@ def test_steps_missed_in_a_stall_are_made_up_half_a_period_after_the_last(speed)
     behind = np.nonzero(late > 1e-9)[0]
     assert behind[0] == k + 1
     assert np.allclose(gaps[k + 1:behind[-1]], gap)
-    # the backlog shrinks by period − gap a step, from 6.3 periods + the gap
+    # the backlog shrinks by period − gap a step, from 1.3 periods + the gap
     n_catch = behind[-1] - behind[0] + 1
     assert n_catch == int(np.ceil(late[k + 1] / (period - gap)))
     assert proc.catch_up_steps == n_catch
@@ -135,7 +141,7 @@ def test_a_wake_late_by_over_half_a_period_gives_the_controller_that_much_more()
 
 
 def test_a_made_up_step_starts_when_the_answer_to_the_last_has_come():
-    k, stall = 20, 7.3
+    k, stall = 20, 2.3
     _, _, period, _ = paced_run(0, 0.0, n_steps=2)
     answer = 0.1 * period  # the controller's answer, after each step's telemetry
     proc, starts, _, t0 = paced_run(k, stall * period, answer_s=answer)
@@ -150,3 +156,27 @@ def test_a_made_up_step_starts_when_the_answer_to_the_last_has_come():
     assert np.allclose(starts[behind[-1] + 1:], grid[behind[-1] + 1:])
     # (and the step that reaches the schedule again: its time came before the answer)
     assert proc.catch_up_steps == behind.size + 1
+
+
+def test_far_behind_the_steps_run_back_to_back_then_paced():
+    # a long stall: the samples must not stay late for as long as a paced catch-up takes
+    # (a link monitor would take it for latency); back to back until CATCH_UP_BACKLOG
+    # periods behind, then paced
+    k, stall = 20, 9.3
+    proc, starts, period, t0 = paced_run(k, stall * period_default(), n_steps=80)
+    grid = t0 + period * np.arange(1, starts.size + 1)
+    gaps = np.diff(starts)
+    late = (starts - grid) / period
+    burst = np.nonzero(np.isclose(gaps, STEP_COST_S))[0]
+    assert burst[0] == k + 1 and np.all(np.diff(burst) == 1)
+    assert np.all(late[burst] > CATCH_UP_BACKLOG)  # each of them began that far behind
+    # the next began within the bound (then waited its paced gap)
+    assert late[burst[-1] + 1] <= CATCH_UP_BACKLOG + CATCH_UP_GAP + 2 * STEP_COST_S / period
+    paced = gaps[burst[-1] + 1:]
+    paced = paced[~np.isclose(paced, period)]
+    assert paced.size > 0 and np.allclose(paced, CATCH_UP_GAP * period + STEP_COST_S)
+    assert np.allclose(starts[-5:], grid[-5:])
+
+
+def period_default() -> float:
+    return paced_run(0, 0.0, n_steps=2)[2]

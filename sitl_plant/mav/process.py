@@ -117,6 +117,11 @@ class LinkSpec:
 # answers; back to back, every missed step but the last read its inputs before its command
 # came.
 CATCH_UP_GAP = 0.5
+# ... but only this many step periods behind the wall clock: further behind (a long stall),
+# the steps run back to back, as a burst of samples read at once after a stall is no
+# evidence of latency to a link monitor (the companion's, LH_LAG_MAX 25 ms for LH_LAG_T
+# 40 ms), where samples late for as long as a paced catch-up takes are.
+CATCH_UP_BACKLOG = 3.0
 
 # The API link's default streams start 8 ms after the GCS link's (PX4's instances are not in
 # step): their 50 Hz streams (GLOBAL_POSITION_INT on both, ATTITUDE and LOCAL_POSITION_NED on
@@ -427,10 +432,12 @@ class PlantProcess:
         process or the host paused) are made up, each starting when an offboard setpoint
         has come since the last one ended, or :data:`CATCH_UP_GAP` periods after it
         (:attr:`catch_up_steps`); a wait that ends more than that late is followed by the
-        same wait (:attr:`late_wakes`)."""
+        same wait (:attr:`late_wakes`). More than :data:`CATCH_UP_BACKLOG` periods behind,
+        the steps run back to back."""
         self._stop = stop
         dt = self.scenario.control_dt_s
         min_gap = CATCH_UP_GAP * dt / speed  # wall s from a step's end to the next's start
+        max_backlog = CATCH_UP_BACKLOG * dt / speed  # wall s behind: beyond, back to back
         wall0 = clock()
         last = -math.inf  # wall time at the end of the last step
         n_sp = 0  # offboard setpoints taken by then
@@ -441,7 +448,10 @@ class PlantProcess:
             if not lockstep:
                 # Wait (serving the sockets) until the wall clock reaches this step.
                 deadline = wall0 + (self.sim.time_s - t0 + dt) / speed
-                if deadline < last + min_gap:
+                if clock() - deadline > max_backlog:
+                    self.catch_up_steps += 1  # far behind: at once, back to back
+                    late = -math.inf
+                elif deadline < last + min_gap:
                     # making up for a stall: from its time on, the step waits for the answer
                     # to the last one (a setpoint), or min_gap from the last one's end
                     self.catch_up_steps += 1
@@ -449,7 +459,7 @@ class PlantProcess:
                                             answer_after=(n_sp, deadline))
                 else:
                     late = self._wait_until(deadline, dt, clock, sleep)
-                if late > min_gap:
+                if min_gap < late <= max_backlog:
                     # Woken that late: a stall, which may have paused the controller too,
                     # in the middle of its answer: it gets the same time after it.
                     self.late_wakes += 1
