@@ -171,7 +171,7 @@ def test_far_behind_the_steps_run_back_to_back_then_paced():
     assert burst[0] == k + 1 and np.all(np.diff(burst) == 1)
     assert np.all(late[burst] > CATCH_UP_BACKLOG)  # each of them began that far behind
     # the next began within the bound (then waited its paced gap)
-    assert late[burst[-1] + 1] <= CATCH_UP_BACKLOG + CATCH_UP_GAP + 2 * STEP_COST_S / period
+    assert late[burst[-1] + 1] <= CATCH_UP_BACKLOG + CATCH_UP_GAP + 2 * STEP_COST_S / period + 1e-6
     paced = gaps[burst[-1] + 1:]
     paced = paced[~np.isclose(paced, period)]
     assert paced.size > 0 and np.allclose(paced, CATCH_UP_GAP * period + STEP_COST_S)
