@@ -181,7 +181,8 @@ def main() -> int:
     # SCHED_OTHER they would also see the loop's own long cycles: no attribution then)
     probe = None
     if args.rt_priority is not None and not args.no_stall_probe:
-        probe = StallProbe(priority=min(args.rt_priority + 10, 99))
+        probe = StallProbe(period_s=0.001, threshold_s=0.0005,
+                           priority=min(args.rt_priority + 10, 99))
         probe.start()
     run = None
     try:
@@ -275,7 +276,7 @@ def main() -> int:
           f"before them: {in_steal} of {dropped}")
     if stalls is not None:
         print(f"host stalls (probes with no project code, one per CPU, SCHED_FIFO above the "
-              f"loop's, late > 1 ms) in the window: {len(win_stalls)}, longest "
+              f"loop's, late > 0.5 ms) in the window: {len(win_stalls)}, longest "
               f"{max((x.late_s for x in win_stalls), default=0.0) * 1e3:.1f} ms; dropped "
               f"steps in one (or in the period after it): {drop_host} of {dropped} (of all "
               f"steps: {chance:.1f} %); late companion cycles in one: {late_host} of {late_c}")
