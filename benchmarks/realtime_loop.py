@@ -24,6 +24,13 @@ Dropped/late cycles: plant control steps that got no new command since the previ
 and companion cycles more than 1.5 periods after the previous one, per 10 000. Companion
 CPU (% of one core) and resident memory from /proc. Floors: p99 ≤ 2 ms, 0 dropped in 10 000,
 companion cycle ≤ 200 µs p99.
+
+With ``--rt-priority``, host-stall probes (benchmarks/host_stalls.py: one process per CPU,
+no project code, SCHED_FIFO 10 above the loop's, waking every 1 ms) run beside the flight;
+each dropped step and late companion cycle is checked against the stalls they saw (a wake
+over 0.5 ms late), and the share of all steps that chance alone would attribute is printed.
+``--cpus 1``: the processes on one CPU (their ``--cpus``), so that a stall of that CPU stops
+them all, which the plant's catch-up absorbs (sitl_plant.mav.process.CATCH_UP_GAP).
 """
 
 from __future__ import annotations
@@ -207,6 +214,7 @@ def main() -> int:
     comp = np.array([[float(x) for x in r] for r in _read(folder / "companion_timing.csv")])
     pub = {int(r[2]): float(r[3]) for r in plant if r[0] == "p" and r[2] != "-1"}
     steps = np.array([float(r[3]) for r in plant if r[0] == "p"])
+    sims = np.array([float(r[1]) for r in plant if r[0] == "p"])  # each step's sim time
     reads = [(int(r[2]), float(r[3])) for r in plant if r[0] == "c"]
     # the measured window: the companion's setpoint stream, less 1 s at either end
     w0, w1 = comp[0, 2] + 1.0, comp[-1, 2] - 1.0
@@ -229,7 +237,11 @@ def main() -> int:
             j = k + 1
     ls, lr = np.array(lat_send) * 1e3, np.array(lat_read) * 1e3
     # plant steps in the window without a new command since the previous step
-    st = steps[(steps >= w0) & (steps <= w1)]
+    in_w = (steps >= w0) & (steps <= w1)
+    st = steps[in_w]
+    # how far each step is behind the wall clock's schedule (s; the median taken as on time)
+    behind = steps - sims
+    behind = np.maximum(behind - np.median(behind), 0.0)[in_w]
     rw = np.array([r[1] for r in reads])
     fresh = np.diff(np.searchsorted(rw, st))
     n_steps = fresh.size
@@ -243,9 +255,9 @@ def main() -> int:
     late_c = int(np.sum(gaps > 1.5 * period))
     if stalls is not None:
         # a dropped step: its command was due between the last step's sample and this step,
-        # or, in a burst of steps the plant runs to catch up after a stall, from a period
-        # before it; a late cycle: between the companion's last send and this one
-        hit = in_stall(stalls, np.minimum(st[:-1], st[1:] - period), st[1:])
+        # or, for a step the plant runs late to catch up after a stall, from a period before
+        # its time on the schedule; a late cycle: between the companion's last send and this
+        hit = in_stall(stalls, np.minimum(st[:-1], st[1:] - period - behind[1:]), st[1:])
         drop_host = int(np.sum(hit[fresh == 0]))
         chance = float(np.mean(hit)) * 100.0  # of every step: what chance alone attributes
         late_i = np.nonzero(gaps > 1.5 * period)[0]
