@@ -19,12 +19,15 @@
 
 **Clocks.** ``now_s`` is the companion's clock (monotonic in :meth:`run`, simulation time in
 lockstep tests). The samples carry the autopilot's boot time; the EKF runs in that clock at
-``now_s + offset``, ``offset = max(sample.time_s − arrival now_s)`` (the offset seen with the
-least latency) over the samples of the last 0.5–1 s (``OFFSET_WINDOW_S``; over all samples in
-lockstep, where the two clocks are one), never before the filter's own time. The window
-follows an autopilot clock that runs slower than ours (its crystal; a simulator that fell
-behind the wall clock after a pause), which an all-time maximum never would: the samples
-would look older and older until the EKF rejected them (``EKF_MAX_LAT``).
+``now_s + offset``, ``offset = max(sample.time_s − arrival now_s)`` over the samples (the
+offset seen with the least latency), never before the filter's own time. With two clocks
+(``run``, or ``shared_clock=False``) the held maximum is forgotten at ``OFFSET_FORGET_S_S``
+(1 ms/s), so that an autopilot clock slower than ours (its crystal's drift: ~10⁻⁴) is
+followed: an all-time maximum would make every sample look older and older, until the EKF
+rejected them (``EKF_MAX_LAT``). Slowly: a latency that grows is still seen as the
+samples' age, which the EKF compensates, for tens of seconds (a window of the last second
+took a 50 ms latency step for a clock offset within a second). In lockstep, and in a
+simulation that steps the companion on the autopilot's clock, the clocks are one.
 
 **Trajectory.** The paper's helix (a_x 2 m, a_y 1 m, ω π/2 rad/s, climb 0.5 m/s) placed when
 the first estimate exists: its start (t = 0) is ``climb_m`` above the vehicle's position.
@@ -117,8 +120,9 @@ _ACTIVE = (SetpointKind.GOTO, SetpointKind.TRAJECTORY)
 # Motor-mode take-off (PX4: COM_SPOOLUP_TIME 1 s, then MPC_TKO_RAMP_T): idle, then a ramp of
 # the collective (fractions of the hover thrust) until the vehicle has risen LIFTOFF_M.
 LIFTOFF_M = 0.1
-# s: the clock offset is the least-latency one of the last half to whole window ("Clocks")
-OFFSET_WINDOW_S = 1.0
+# s/s: the rate at which the clock offset's held maximum is forgotten ("Clocks"): 10× a
+# crystal's drift, half the link monitor's lag forgetting (LH_LAG_FORGET)
+OFFSET_FORGET_S_S = 1e-3
 SPOOLUP_S = 1.0
 TAKEOFF_RAMP_S = 1.5
 IDLE_THRUST = 0.15
@@ -194,7 +198,9 @@ class Companion:
     ``log_path``: the flight log CSV (:mod:`companion.flightlog`), written as it goes;
     ``signing`` / ``allow_sources``: MAVLink 2 signing and the command allow-list of the link
     (:mod:`mavlink_bridge.signing`); ``log_thread``: the flight log is written by a background
-    thread (``False``: in the loop, for lockstep)."""
+    thread (``False``: in the loop, for lockstep). ``shared_clock``: ``clock`` is the
+    autopilot's own (the default when a clock is given: a simulation stepping both), so the
+    clock offset is not forgotten ("Clocks"); ``False`` for a clock of our own."""
 
     def __init__(self, transport: Transport, config: CompanionConfig = CompanionConfig(), *,
                  clock: Callable[[], float] | None = None,
@@ -202,8 +208,10 @@ class Companion:
                  log_path: Path | None = None,
                  signing: SigningConfig | None = None,
                  allow_sources: SourceAllowList | None = None,
-                 log_thread: bool = True) -> None:
+                 log_thread: bool = True, shared_clock: bool | None = None) -> None:
         self.config = config
+        # two clocks (ours, the autopilot's): the offset's held maximum is forgotten
+        self._forget_offset = not (clock is not None if shared_clock is None else shared_clock)
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self._tick_s = 0.0  # lockstep: the autopilot's last tick (the connection's clock)
         self._lockstep = False
@@ -249,10 +257,7 @@ class Companion:
         self._ctrl: object | None = None  # controller state while active (GOTO/FLY/HANDBACK)
         self._thrust_prev_n = self.vehicle.mass_kg * 9.81  # attitude mode: last thrust sent
         self._offset_s = -math.inf  # autopilot clock − companion clock (least latency)
-        # the offset's window: the maxima of this half-window and of the last, and the end of
-        # this one (run_lockstep: never reached, the offset is the all-time maximum)
-        self._offset_cur_s = self._offset_prev_s = -math.inf
-        self._offset_end_s = -math.inf
+        self._offset_now_s = 0.0  # our time at the last estimate step (the forgetting)
         self._att: AttitudeSample | None = None
         self._pos: PositionSample | None = None
         self._imu: ImuSample | None = None
@@ -510,12 +515,10 @@ class Companion:
         self.pid = PidController(self.pid_gains, self.vehicle, self._alloc)
 
     def _estimate(self, samples: tuple, now_s: float) -> None:
-        off = self._offset_cur_s
-        if now_s >= self._offset_end_s:  # a new half-window (not in lockstep)
-            half = 0.5 * OFFSET_WINDOW_S
-            self._offset_prev_s = off if now_s < self._offset_end_s + half else -math.inf
-            off = -math.inf
-            self._offset_end_s = now_s + half
+        off = self._offset_s
+        if self._forget_offset:  # two clocks: follow a drift ("Clocks")
+            off -= OFFSET_FORGET_S_S * (now_s - self._offset_now_s)
+            self._offset_now_s = now_s
         for s in samples:
             if s.time_s - now_s > off:  # (max() and a store per sample, written out)
                 off = s.time_s - now_s
@@ -525,9 +528,7 @@ class Companion:
                 self._pos = s
             else:
                 self._imu = s
-        self._offset_cur_s = off
-        prev = self._offset_prev_s
-        self._offset_s = off if off > prev else prev
+        self._offset_s = off
         if self.ekf is None:
             if self._att is None or self._pos is None:
                 return
@@ -739,7 +740,7 @@ class Companion:
         wall time (the plant stopped or died): the clock goes on with the wall clock from the
         last tick, so the heartbeat timeout and the handback rules apply as in real time."""
         self._lockstep = True
-        self._offset_end_s = math.inf  # one clock: no window
+        self._forget_offset = False  # the autopilot's ticks are our clock
         conn = self.link.conn
         target = self.link.target
         buf: list[ReceivedMessage] = []

@@ -31,7 +31,8 @@ class Lockstep:
                                  home=GeoPoint(*PX4_HOME), transports={"onboard": a},
                                  log=lambda s: None)
         self.logs: list[str] = []
-        self.comp = Companion(b, config, clock=self.comp_now, log=self.logs.append)
+        self.comp = Companion(b, config, clock=self.comp_now, log=self.logs.append,
+                              shared_clock=comp_clock_rate == 1.0)
         self.errors: list[np.ndarray] = []  # truth − reference in FLY (3,), m
         self.est_errors: list[float] = []  # |estimate − reference| in FLY, m
         self.fly_t: list[float] = []
@@ -125,18 +126,18 @@ def test_attitude_mode_ndob_flies_the_helix_and_hands_back_to_hold():
 
 
 def test_an_autopilot_clock_slower_than_ours_is_followed():
-    # The autopilot's clock 1500 ppm slower than ours (a crystal's drift, 15× over): over the
-    # ~17 s run its samples' offset to our clock drifts by ~25 ms. The EKF runs at our time +
-    # the least-latency offset of the last 0.5–1 s, so it stays within the window's drift
-    # (≤ 1.5 ms) of the newest sample; an all-time offset would put it ~25 ms ahead.
-    drift = 1.5e-3
+    # The autopilot's clock 500 ppm slower than ours (5× a crystal's drift): over the ~17 s
+    # run its samples' offset to our clock drifts by ~8.5 ms. The EKF runs at our time + the
+    # least-latency offset, forgotten at 1 ms/s, so it stays near the newest sample; an
+    # all-time offset would put it ~8.5 ms ahead, and after ~17 min past EKF_MAX_LAT.
+    drift = 5e-4
     ls = _fly(CompanionConfig(mode="motors", controller="ndob", duration_s=8.0), 1.0 + drift)
-    print("\nmotors/ndob, autopilot clock 1500 ppm slow:", _check_flight(ls, 0.3, 8.0))
+    print("\nmotors/ndob, autopilot clock 500 ppm slow:", _check_flight(ls, 0.3, 8.0))
     ekf = ls.comp.ekf
     assert ekf is not None and ekf.n_att_rejected == 0 and ekf.n_pos_rejected == 0
     newest_s = (ls.k - 1) * DT  # the plant's time at its last step, which the companion read
-    assert drift * newest_s > 0.02
-    assert 0.0 <= ekf.time_s - newest_s < drift * 1.0 + 1e-4, ekf.time_s - newest_s
+    assert drift * newest_s > 0.008
+    assert -1e-9 <= ekf.time_s - newest_s < 1e-3, ekf.time_s - newest_s
 
 
 def test_config_and_cli_errors():
