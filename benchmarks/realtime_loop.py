@@ -213,8 +213,8 @@ def main() -> int:
     plant = _read(folder / "plant_timing.csv")
     comp = np.array([[float(x) for x in r] for r in _read(folder / "companion_timing.csv")])
     pub = {int(r[2]): float(r[3]) for r in plant if r[0] == "p" and r[2] != "-1"}
-    steps = np.array([float(r[3]) for r in plant if r[0] == "p"])
-    sims = np.array([float(r[1]) for r in plant if r[0] == "p"])  # each step's sim time
+    # each step: its sim time and the wall time its telemetry went out
+    sims, steps = np.array([(float(r[1]), float(r[3])) for r in plant if r[0] == "p"]).T
     reads = [(int(r[2]), float(r[3])) for r in plant if r[0] == "c"]
     # the measured window: the companion's setpoint stream, less 1 s at either end
     w0, w1 = comp[0, 2] + 1.0, comp[-1, 2] - 1.0

@@ -84,6 +84,11 @@ def paced_run(stall_at: int, stall_s: float, n_steps: int = 60, speed: float = 1
     return proc, np.array(starts), proc.scenario.control_dt_s / speed, t_start
 
 
+
+def period_default() -> float:
+    """The control period (wall s) of the default scenario at 1×."""
+    return paced_run(0, 0.0, n_steps=2)[2]
+
 @pytest.mark.parametrize("speed", [1.0, 4.0])
 def test_steps_missed_in_a_stall_are_made_up_half_a_period_after_the_last(speed):
     k, stall = 20, 2.3  # step k takes 2.3 periods more: the next 2 steps' deadlines pass
@@ -112,7 +117,7 @@ def test_steps_missed_in_a_stall_are_made_up_half_a_period_after_the_last(speed)
 
 def test_a_wake_late_by_under_half_a_period_keeps_the_schedule():
     k = 20
-    _, _, period, _ = paced_run(0, 0.0, n_steps=2)
+    period = period_default()
     proc, starts, _, t0 = paced_run(0, 0.0, oversleep=(k, 0.3 * period))
     grid = t0 + period * np.arange(1, starts.size + 1)
     gaps = np.diff(starts)
@@ -128,7 +133,7 @@ def test_a_wake_late_by_over_half_a_period_gives_the_controller_that_much_more()
     # the stall came while the plant waited: the controller, paused as well, may have been
     # in the middle of its answer; the step waits CATCH_UP_GAP periods more after waking
     k = 20
-    _, _, period, _ = paced_run(0, 0.0, n_steps=2)
+    period = period_default()
     proc, starts, _, t0 = paced_run(0, 0.0, oversleep=(k, 2.7 * period))
     grid = t0 + period * np.arange(1, starts.size + 1)
     assert proc.late_wakes == 1
@@ -142,7 +147,7 @@ def test_a_wake_late_by_over_half_a_period_gives_the_controller_that_much_more()
 
 def test_a_made_up_step_starts_when_the_answer_to_the_last_has_come():
     k, stall = 20, 2.3
-    _, _, period, _ = paced_run(0, 0.0, n_steps=2)
+    period = period_default()
     answer = 0.1 * period  # the controller's answer, after each step's telemetry
     proc, starts, _, t0 = paced_run(k, stall * period, answer_s=answer)
     grid = t0 + period * np.arange(1, starts.size + 1)
@@ -177,6 +182,3 @@ def test_far_behind_the_steps_run_back_to_back_then_paced():
     assert paced.size > 0 and np.allclose(paced, CATCH_UP_GAP * period + STEP_COST_S)
     assert np.allclose(starts[-5:], grid[-5:])
 
-
-def period_default() -> float:
-    return paced_run(0, 0.0, n_steps=2)[2]

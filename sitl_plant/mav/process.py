@@ -224,9 +224,9 @@ class PlantProcess:
         self.peer_start_timeout_s = float(peer_start_timeout_s)
         self.peer_engaged = False  # the peer answered and is waited for each step
         self.peer_stalls = 0  # times the peer did not answer in time
+        self.peer_reengaged = 0  # times a stalled peer answered again and was waited for again
         self.catch_up_steps = 0  # real time: steps run late, CATCH_UP_GAP after the last (run)
         self.late_wakes = 0  # real time: waits that ended over CATCH_UP_GAP late (run)
-        self.peer_reengaged = 0  # times a stalled peer answered again and was waited for again
         self._stalled_ns = -1  # ts1 of the tick the peer last failed to answer
         self._revived = False  # a stalled peer answered a tick sent after its stall
         self._expected_ns: int | None = None  # ts1 of the TIMESYNC request awaiting an answer
@@ -313,7 +313,7 @@ class PlantProcess:
                     # read now (else select returns at once until the deadline: a spinning
                     # loop); handled at the coming step's time, as it would be by that
                     # step's own poll
-                    self.server.poll_links(self.sim.time_s)
+                    srv.poll_links(self.sim.time_s)
             else:
                 sleep(wait)
             if wait > dt:  # late data between steps is handled at the next step
