@@ -62,7 +62,7 @@ def main() -> None:
             ref = sc.trajectory.sample(t)
             st, out = ctrl.step(st, est, ref, sc.control_dt_s)
             cmd = out.command
-            rows.append((t, sim.state, ref, est, out, sim.output, sim.ext))
+            rows.append((t, sim.truth_values(), ref, est, out, sim.output))
         states.append(sim.state)
         cmds.append(cmd)
         exts.append(sim.disturbance.sample(t))

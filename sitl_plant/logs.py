@@ -6,6 +6,7 @@ The CSV is flushed every ``flush_every`` rows, so a run killed at any moment lea
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
 
@@ -94,13 +95,13 @@ class RunLog:
             self._fh = None
 
 
-def lumped_disturbances(s, po, mass_kg: float, inv_j: list[float]
+def lumped_disturbances(q_wxyz: Sequence[float], po, mass_kg: float, inv_j: list[float]
                         ) -> tuple[list[float], list[float]]:
     """(d_p NED m/s², d_η FRD rad/s²) as the observers define them — everything but the
-    rotors and gravity — from the state ``s`` and the last physics step's output ``po``
-    (a PlantOutput). Python floats: this runs every control step, where numpy's per-call
-    overhead on 3-vectors would dominate."""
-    qw, qx, qy, qz = s.q_wxyz.tolist()
+    rotors and gravity — from the attitude ``q_wxyz`` (4 floats) and the last physics step's
+    output ``po`` (a PlantOutput) there. Python floats: this runs every control step, where
+    numpy's per-call overhead on 3-vectors would dominate."""
+    qw, qx, qy, qz = q_wxyz
     fx, fy, fz = po.specific_force_frd_m_s2.tolist()
     fz += po.thrust_n / mass_kg
     dp = [

@@ -25,7 +25,7 @@ from companion.control.base import Controller, ControlOutput
 from companion.control.ndob import NdobController
 from companion.control.pid import PidController
 from companion.estimation.ekf import ekf_init, ekf_step
-from companion.geometry import wrap_pi
+from companion.geometry import quat_to_euler_floats, wrap_pi
 from companion.threads import single_threaded_blas
 from companion.types import (
     AttitudeSample,
@@ -35,7 +35,7 @@ from companion.types import (
 )
 from sitl_plant.logs import RunLog, lumped_disturbances, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
-from sitl_plant.physics import ExternalInputs, RigidBodyState
+from sitl_plant.physics import RigidBodyState
 from sitl_plant.scenario import Scenario
 from sitl_plant.sim import Simulation
 
@@ -145,7 +145,7 @@ def run_inproc(
                 else:
                     cmd = out.command
                 if t >= -1e-12:
-                    _log_row(log, t, sim.state, ref, estimate, out, sim.output, sim.ext, m,
+                    _log_row(log, t, sim.truth_values(), ref, estimate, out, sim.output, m,
                              inv_j)
             if progress is not None and t >= 0 and t - last_progress >= 0.5:
                 progress(t)
@@ -165,22 +165,24 @@ def run_inproc(
 def _log_row(
     log: RunLog,
     t: float,
-    s: RigidBodyState,
+    truth: tuple[list[float], list[float], tuple[float, ...]],
     ref: TrajectoryPoint,
     est: StateEstimate,
     out: ControlOutput,
     po,  # PlantOutput | None
-    ext: ExternalInputs,
     m: float,
     inv_j: list[float],
 ) -> None:
+    """Append the row of control step ``t``; ``truth``: :meth:`Simulation.truth_values`."""
     # Python floats, not numpy on 3-vectors: a row is ~60 scalars and numpy's per-call
     # overhead would dominate (this runs every control step).
-    euler = s.euler_rad.tolist()
-    pos = s.pos_ned_m.tolist()
+    y, w, ext = truth
+    pos = y[0:3]
+    q = y[6:10]
+    euler = quat_to_euler_floats(*q)
     if po is not None:
         thrust, tau = po.thrust_n, po.torque_frd_nm.tolist()
-        dp_true, deta_true = lumped_disturbances(s, po, m, inv_j)
+        dp_true, deta_true = lumped_disturbances(q, po, m, inv_j)
     else:
         thrust = out.command.wrench.thrust_n
         tau = out.command.wrench.torque_frd_nm.tolist()
@@ -190,12 +192,12 @@ def _log_row(
     ref_pos = ref.pos_ned_m.tolist()
     pos_err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, ref_pos, strict=True)))
     log.append([
-        t, *pos, *s.vel_ned_m_s.tolist(), *euler, *s.omega_frd_rad_s.tolist(),
+        t, *y[0:6], *euler, *y[10:13],
         *ref_pos, *ref.vel_ned_m_s.tolist(), *sp,
         *est.pos_ned_m.tolist(), *est.vel_ned_m_s.tolist(), *est.euler_rad.tolist(),
         out.requested.thrust_n, *out.requested.torque_frd_nm.tolist(),
-        thrust, *tau, *s.rotor_omega_rad_s.tolist(),
+        thrust, *tau, *w,
         *dp_true, *out.d_p_hat_m_s2.tolist(), *deta_true, *out.d_eta_hat_rad_s2.tolist(),
-        *ext.wind_ned_m_s.tolist(),
+        *ext[15:18],
         pos_err, att_err,
     ])

@@ -110,6 +110,14 @@ class Simulation:
             self._state = self.plant.unflatten(self._y, self._w)
         return self._state
 
+    def truth_values(self) -> tuple[list[float], list[float], tuple[float, ...]]:
+        """The ground truth now as floats, without building :attr:`state` and :attr:`ext`:
+        ``(y, w, ext_values)`` = p (3), v (3), q_wxyz (4), ω FRD (3); the rotor speeds (rad/s);
+        the last step's external inputs as :meth:`ExternalInputs.values`. The per-step logs'
+        path. Every step replaces these objects and never modifies them: a caller may keep
+        them after the simulation moves on, and must not modify them either."""
+        return self._y, self._w, self._ext_values
+
     def _kinematics(self) -> list[float]:
         return self._y  # (p, v, q, ω: the flat state's first 13 floats, never modified)
 

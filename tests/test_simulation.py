@@ -181,3 +181,41 @@ def test_external_inputs_made_ahead_fly_the_same_and_a_switch_discards_them():
     assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
     # the switch did act: the paper scenario has no other disturbance, so its inputs are 0
     assert not np.array(sim.ext.values()).any()
+
+
+def test_truth_values_hold_the_state_and_external_inputs_bit_for_bit():
+    """The per-step logs read Simulation.truth_values instead of building state and ext:
+    the same floats, and a truth row made from them that agrees with the objects (the lumped
+    disturbances against R(q) (f_sp + f/m e3) and ω̇ − J⁻¹ τ, worked out here with numpy)."""
+    from companion.geometry import quat_to_rotation
+    from sitl_plant.truthlog import truth_columns, truth_row
+
+    sc = load_scenario("paper")
+    sim = Simulation(sc, preroll_steps=40)
+    af = sc.airframe
+    ctrl = build_controller("pid", sc)
+    st = ctrl.init(truth_estimate(0.0, sim.state))
+    cols = truth_columns(af.n_rotors)
+    for k in range(150):
+        st, out = ctrl.step(st, truth_estimate(sim.time_s, sim.state),
+                            sc.trajectory.sample(max(sim.time_s, 0.0)), sc.control_dt_s)
+        sim.advance(out.command, sc.control_every)
+        y, w, ext = sim.truth_values()
+        s, po = sim.state, sim.output
+        assert np.array(y + w).tobytes() == _vec(s), k
+        assert ext == sim.ext.values(), k
+        row = dict(zip(cols, truth_row(sim.time_s, sim, (1.0, 0.0, 0.0, 0.0)), strict=True))
+        got = [row[c] for c in cols[1:13]] + [row[f"rotor{i}_rad_s"] for i in range(8)]
+        expect = np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad, s.omega_frd_rad_s,
+                                 s.rotor_omega_rad_s])
+        assert np.array(got).tobytes() == expect.tobytes(), k
+        assert [row[f"wind_{a}_m_s"] for a in "ned"] == sim.ext.wind_ned_m_s.tolist()
+        dp = quat_to_rotation(s.q_wxyz) @ (po.specific_force_frd_m_s2
+                                           + [0.0, 0.0, po.thrust_n / af.mass_kg])
+        deta = po.ang_accel_frd_rad_s2 - po.torque_frd_nm / af.inertia_kg_m2
+        np.testing.assert_allclose([row[f"dp_true_{a}_m_s2"] for a in "ned"], dp,
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose([row[f"deta_true_{a}_rad_s2"] for a in "xyz"], deta,
+                                   rtol=1e-12, atol=1e-12)
+    assert sim.time_s > 0.5  # the paper's disturbances were on for most of it
+    assert np.any(np.abs(deta) > 0.1)
