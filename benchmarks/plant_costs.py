@@ -62,7 +62,7 @@ def main() -> None:
             ref = sc.trajectory.sample(t)
             st, out = ctrl.step(st, est, ref, sc.control_dt_s)
             cmd = out.command
-            rows.append((t, sim.truth_values(), ref, est, out, sim.output))
+            rows.append((t, sim.truth_values(), ref, est, out, sim.output_values()))
         states.append(sim.state)
         cmds.append(cmd)
         exts.append(sim.disturbance.sample(t))

@@ -95,15 +95,16 @@ class RunLog:
             self._fh = None
 
 
-def lumped_disturbances(q_wxyz: Sequence[float], po, mass_kg: float, inv_j: list[float]
-                        ) -> tuple[list[float], list[float]]:
+def lumped_disturbances(q_wxyz: Sequence[float], output: tuple, mass_kg: float,
+                        inv_j: list[float]) -> tuple[list[float], list[float]]:
     """(d_p NED m/s², d_η FRD rad/s²) as the observers define them — everything but the
     rotors and gravity — from the attitude ``q_wxyz`` (4 floats) and the last physics step's
-    output ``po`` (a PlantOutput) there. Python floats: this runs every control step, where
-    numpy's per-call overhead on 3-vectors would dominate."""
+    output there as :meth:`Simulation.output_values` (thrust, torque, specific force, ω̇).
+    Python floats: this runs every control step, where numpy's per-call overhead on
+    3-vectors would dominate."""
     qw, qx, qy, qz = q_wxyz
-    fx, fy, fz = po.specific_force_frd_m_s2.tolist()
-    fz += po.thrust_n / mass_kg
+    thrust_n, torque, (fx, fy, fz), ang_accel = output
+    fz += thrust_n / mass_kg
     dp = [
         (1.0 - 2.0 * (qy * qy + qz * qz)) * fx + 2.0 * (qx * qy - qw * qz) * fy
         + 2.0 * (qx * qz + qw * qy) * fz,
@@ -112,6 +113,5 @@ def lumped_disturbances(q_wxyz: Sequence[float], po, mass_kg: float, inv_j: list
         2.0 * (qx * qz - qw * qy) * fx + 2.0 * (qy * qz + qw * qx) * fy
         + (1.0 - 2.0 * (qx * qx + qy * qy)) * fz,
     ]
-    deta = [a - b * c for a, b, c in zip(po.ang_accel_frd_rad_s2.tolist(),
-                                         po.torque_frd_nm.tolist(), inv_j, strict=True)]
+    deta = [a - b * c for a, b, c in zip(ang_accel, torque, inv_j, strict=True)]
     return dp, deta

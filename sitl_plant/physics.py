@@ -754,8 +754,7 @@ class Plant:
         """Free-flight :class:`PlantOutput` at ``(v, q, ω)`` (q unit) with stage input ``u``
         (``forces``: :meth:`_free_forces` of these arguments, if already computed)."""
         anx, any_, anz = c[6:9]
-        thr, alx, aly, alz = u
-        gx_, gy_, gz_ = self._gyro
+        thr = u[0]
         (r00, r01, r02, r10, r11, r12, r20, r21, r22, sx, sy, sz, dx, dy, dz, sfx, sfy,
          sfz) = forces or self._free_forces(vx, vy, vz, qw, qx, qy, qz, c, thr)
         ax = r00 * sx + r01 * sy + r02 * sz + anx
@@ -765,13 +764,35 @@ class Plant:
         return PlantOutput(
             specific_force_frd_m_s2=np.array((sfx, sfy, sfz)),
             accel_ned_m_s2=np.array((ax, ay, az)),
-            ang_accel_frd_rad_s2=np.array((alx - gx_ * wy * wz, aly - gy_ * wz * wx,
-                                           alz - gz_ * wx * wy)),
+            ang_accel_frd_rad_s2=np.array(self._ang_accel(u, wx, wy, wz)),
             thrust_n=thrust_n,
             torque_frd_nm=np.array(torque),
             drag_frd_n=np.array((-m * dx, -m * dy, -m * dz)),
             on_ground=on_ground,
         )
+
+    def log_values_of(self, pending: tuple) -> tuple[float, tuple[float, float, float],
+                                                     tuple[float, float, float],
+                                                     tuple[float, float, float]]:
+        """``(thrust_n, torque_frd_nm, specific_force_frd_m_s2, ang_accel_frd_rad_s2)`` of
+        ``output_of(pending)`` as floats, without building the output (the per-step logs'
+        path: the same arithmetic, the same bits)."""
+        if pending[0]:
+            o = self._finish_output(*pending[1])
+            sf, al = o.specific_force_frd_m_s2.tolist(), o.ang_accel_frd_rad_s2.tolist()
+            return o.thrust_n, tuple(o.torque_frd_nm.tolist()), tuple(sf), tuple(al)
+        vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u, c, thrust_n, torque, _ = pending[1]
+        last = self._forces_of
+        f = last[1] if last[0] is pending else self._free_forces(vx, vy, vz, qw, qx, qy, qz,
+                                                                   c, u[0])
+        return thrust_n, torque, f[15:18], self._ang_accel(u, wx, wy, wz)
+
+    def _ang_accel(self, u: tuple[float, float, float, float], wx: float, wy: float,
+                   wz: float) -> tuple[float, float, float]:
+        """ω̇ (FRD) of the free-flight output: the stage input's ω̇ and the gyroscopic term."""
+        _, alx, aly, alz = u
+        gx_, gy_, gz_ = self._gyro
+        return alx - gx_ * wy * wz, aly - gy_ * wz * wx, alz - gz_ * wx * wy
 
     def specific_force_of(self, pending: tuple) -> tuple[float, float, float]:
         """``output_of(pending).specific_force_frd_m_s2`` (m/s², FRD) as floats, without

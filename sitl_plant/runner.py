@@ -145,7 +145,7 @@ def run_inproc(
                 else:
                     cmd = out.command
                 if t >= -1e-12:
-                    _log_row(log, t, sim.truth_values(), ref, estimate, out, sim.output, m,
+                    _log_row(log, t, sim.truth_values(), ref, estimate, out, sim.output_values(), m,
                              inv_j)
             if progress is not None and t >= 0 and t - last_progress >= 0.5:
                 progress(t)
@@ -169,11 +169,12 @@ def _log_row(
     ref: TrajectoryPoint,
     est: StateEstimate,
     out: ControlOutput,
-    po,  # PlantOutput | None
+    po: tuple | None,
     m: float,
     inv_j: list[float],
 ) -> None:
-    """Append the row of control step ``t``; ``truth``: :meth:`Simulation.truth_values`."""
+    """Append the row of control step ``t``; ``truth`` and ``po``: the simulation's
+    :meth:`~Simulation.truth_values` and :meth:`~Simulation.output_values`."""
     # Python floats, not numpy on 3-vectors: a row is ~60 scalars and numpy's per-call
     # overhead would dominate (this runs every control step).
     y, w, ext = truth
@@ -181,16 +182,19 @@ def _log_row(
     q = y[6:10]
     euler = quat_to_euler_floats(*q)
     if po is not None:
-        thrust, tau = po.thrust_n, po.torque_frd_nm.tolist()
+        thrust, tau = po[0], po[1]
         dp_true, deta_true = lumped_disturbances(q, po, m, inv_j)
     else:
         thrust = out.command.wrench.thrust_n
         tau = out.command.wrench.torque_frd_nm.tolist()
         dp_true = deta_true = [0.0, 0.0, 0.0]
     sp = out.euler_sp_rad.tolist()
-    att_err = math.sqrt(sum(wrap_pi(a - b) ** 2 for a, b in zip(euler, sp, strict=True)))
     ref_pos = ref.pos_ned_m.tolist()
-    pos_err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, ref_pos, strict=True)))
+    # written out, in sum()'s order (the same bits, without a generator per row)
+    att_err = math.sqrt(wrap_pi(euler[0] - sp[0]) ** 2 + wrap_pi(euler[1] - sp[1]) ** 2
+                        + wrap_pi(euler[2] - sp[2]) ** 2)
+    pos_err = math.sqrt((pos[0] - ref_pos[0]) ** 2 + (pos[1] - ref_pos[1]) ** 2
+                        + (pos[2] - ref_pos[2]) ** 2)
     log.append([
         t, *y[0:6], *euler, *y[10:13],
         *ref_pos, *ref.vel_ned_m_s.tolist(), *sp,

@@ -118,6 +118,16 @@ class Simulation:
         them after the simulation moves on, and must not modify them either."""
         return self._y, self._w, self._ext_values
 
+    def output_values(self) -> tuple[float, tuple[float, float, float],
+                                     tuple[float, float, float],
+                                     tuple[float, float, float]] | None:
+        """``(thrust_n, torque_frd_nm, specific_force_frd_m_s2, ang_accel_frd_rad_s2)`` of
+        :attr:`output` as floats (None before the first step), without building it: the
+        per-step logs' path (:meth:`Plant.log_values_of`)."""
+        if self._pending is None:
+            return None
+        return self.plant.log_values_of(self._pending)
+
     def _kinematics(self) -> list[float]:
         return self._y  # (p, v, q, ω: the flat state's first 13 floats, never modified)
 

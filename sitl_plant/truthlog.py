@@ -13,7 +13,6 @@ import numpy as np
 from companion.airframe import Airframe
 from companion.geometry import quat_to_euler, quat_to_euler_floats
 from sitl_plant.logs import lumped_disturbances
-from sitl_plant.physics import PlantOutput
 from sitl_plant.sim import Simulation
 
 _AX = ("n", "e", "d")
@@ -35,20 +34,21 @@ def truth_row(t_s: float, sim: Simulation,
               q_sp_wxyz: tuple[float, float, float, float] | None = None) -> list[float]:
     """The values of :func:`truth_columns` for the simulation's current state;
     ``q_sp_wxyz``: the autopilot's attitude setpoint (NaN when None)."""
-    return truth_row_of(t_s, sim.truth_values(), sim.output, q_sp_wxyz, sim.plant.airframe)
+    return truth_row_of(t_s, sim.truth_values(), sim.output_values(), q_sp_wxyz,
+                        sim.plant.airframe)
 
 
 def truth_row_of(t_s: float, truth: tuple[list[float], list[float], tuple[float, ...]],
-                 po: PlantOutput | None, q_sp_wxyz: tuple[float, float, float, float] | None,
+                 po: tuple | None, q_sp_wxyz: tuple[float, float, float, float] | None,
                  af: Airframe) -> list[float]:
-    """:func:`truth_row` of a simulation's :meth:`Simulation.truth_values` and its plant
-    output there (None before the first physics step), taken at ``t_s`` (they are not
-    modified afterwards: the row can be formatted after the simulation moved on)."""
+    """:func:`truth_row` of a simulation's :meth:`~Simulation.truth_values` and
+    :meth:`~Simulation.output_values` (None before the first physics step), taken at
+    ``t_s`` (immutable: the row can be formatted after the simulation moved on)."""
     y, w, ext = truth
     if po is None:  # before the first physics step
         thrust, tau, dp, deta = float("nan"), _NAN3, [0.0] * 3, [0.0] * 3
     else:
-        thrust, tau = po.thrust_n, po.torque_frd_nm
+        thrust, tau = po[0], po[1]
         dp, deta = lumped_disturbances(y[6:10], po, af.mass_kg,
                                        (1.0 / af.inertia_kg_m2).tolist())
     return [t_s, *y[0:6], *quat_to_euler_floats(*y[6:10]), *y[10:13], thrust, *tau,

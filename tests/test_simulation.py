@@ -49,6 +49,11 @@ def test_simulation_matches_plant_step_and_sensor_poll_bit_for_bit(ground):
         for f in dataclasses.fields(PlantOutput):
             assert np.array_equal(getattr(sim.output, f.name), getattr(o_ref, f.name)), f.name
         assert sim.ext.values() == ext.values()
+        # the logs' flat path: the same floats as the objects'
+        assert sim.output_values() == (o_ref.thrust_n, tuple(o_ref.torque_frd_nm.tolist()),
+                                       tuple(o_ref.specific_force_frd_m_s2.tolist()),
+                                       tuple(o_ref.ang_accel_frd_rad_s2.tolist())), k
+        assert sim.truth_values()[2] == ext.values()
         assert len(released) == len(released_ref)
         for a, b in zip(released, released_ref, strict=True):
             assert type(a) is type(b) and a.time_s == b.time_s

@@ -273,7 +273,7 @@ class PlantProcess:
                 srv.imu = m
         # the truth at t: its row is formatted once the tick is out (it overlaps the peer's
         # step); the truth values and output at t are not changed by the advance
-        truth = (t, self.sim.truth_values(), self.sim.output,
+        truth = (t, self.sim.truth_values(), self.sim.output_values(),
                  srv.state.q_sp_wxyz) if self.truth is not None else None
         self.pending = self.sim.advance(cmd, self.every)
         if self.peer is None:
