@@ -97,12 +97,18 @@ class FlightLog(CsvRows):
              torque_nm: np.ndarray | None, d_p_hat: np.ndarray | None,
              d_eta_hat: np.ndarray | None) -> None:
         self.write((t_s, phase, float("nan") if t_traj_s is None else t_traj_s,
-                    *ref.pos_ned_m, *ref.vel_ned_m_s, ref.yaw_rad,
-                    *est.pos_ned_m, *est.vel_ned_m_s, *est.euler_rad,
-                    *(_NAN3 if euler_sp_rad is None else euler_sp_rad), thrust_n,
-                    *(_NAN3 if torque_nm is None else torque_nm),
-                    *(_NAN3 if d_p_hat is None else d_p_hat),
-                    *(_NAN3 if d_eta_hat is None else d_eta_hat)))
+                    *_floats(ref.pos_ned_m), *_floats(ref.vel_ned_m_s), ref.yaw_rad,
+                    *_floats(est.pos_ned_m), *_floats(est.vel_ned_m_s),
+                    *_floats(est.euler_rad), *_floats(euler_sp_rad), thrust_n,
+                    *_floats(torque_nm), *_floats(d_p_hat), *_floats(d_eta_hat)))
+
+
+def _floats(a: np.ndarray | None) -> list[float] | tuple[float, ...]:
+    """The entries of a row's vector as Python floats (NaNs for None): unpacking an array
+    makes a numpy scalar per entry, ~5x the cost of ``tolist`` (every control step)."""
+    if a is None:
+        return _NAN3
+    return a.tolist() if type(a) is np.ndarray else [float(v) for v in a]
 
 
 def read_flight_log(path: Path) -> tuple[tuple[str, ...], np.ndarray]:

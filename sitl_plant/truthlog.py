@@ -8,10 +8,8 @@ them on ``t_s`` into the same run-log columns.
 
 from __future__ import annotations
 
-import numpy as np
-
 from companion.airframe import Airframe
-from companion.geometry import quat_to_euler, quat_to_euler_floats
+from companion.geometry import quat_to_euler_floats
 from sitl_plant.logs import lumped_disturbances
 from sitl_plant.sim import Simulation
 
@@ -53,4 +51,5 @@ def truth_row_of(t_s: float, truth: tuple[list[float], list[float], tuple[float,
                                        (1.0 / af.inertia_kg_m2).tolist())
     return [t_s, *y[0:6], *quat_to_euler_floats(*y[6:10]), *y[10:13], thrust, *tau,
             *w, *dp, *deta, *ext[15:18],
-            *(quat_to_euler(np.array(q_sp_wxyz)) if q_sp_wxyz is not None else _NAN3)]
+            *(quat_to_euler_floats(*map(float, q_sp_wxyz)) if q_sp_wxyz is not None
+              else _NAN3)]
