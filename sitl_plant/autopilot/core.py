@@ -1926,18 +1926,17 @@ class Autopilot:
     # =========================================================================================
 
     def kinematic_telemetry(self, state: AutopilotState
-                            ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                       float]:
+                            ) -> tuple[float, Vec3, Vec3, Vec3, Vec3, float]:
         """(time_boot_s, pos_ned_m, vel_ned_m_s, euler_rad, omega_frd_rad_s,
-        position.alt_amsl_m) of :meth:`telemetry` (the same values), without the rest."""
+        position.alt_amsl_m) of :meth:`telemetry` (the same values; the vectors as tuples of
+        floats, what the encoders read: no arrays made at every step), without the rest."""
         t = state.time_s if state.time_s == state.time_s else state.boot_time_s
         est = state.estimate
         if est is None:
-            return (t - state.boot_time_s, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
-                    state.home.alt_amsl_m)
-        return (t - state.boot_time_s, np.array(est.pos_ned_m), np.array(est.vel_ned_m_s),
-                np.array(est.euler_rad), np.array(est.omega_frd_rad_s),
-                self._proj.ref.alt_amsl_m - float(est.pos_ned_m[2]))
+            return (t - state.boot_time_s, ZERO3, ZERO3, ZERO3, ZERO3, state.home.alt_amsl_m)
+        p = _t3(est.pos_ned_m)
+        return (t - state.boot_time_s, p, _t3(est.vel_ned_m_s), _t3(est.euler_rad),
+                _t3(est.omega_frd_rad_s), self._proj.ref.alt_amsl_m - p[2])
 
     def geodetic_telemetry(self, state: AutopilotState) -> tuple[GeoPoint, float, np.ndarray]:
         """(position, relative_alt_m, q_wxyz) of :meth:`telemetry` (the same values), without
