@@ -12,6 +12,8 @@ from typing import IO
 
 import numpy as np
 
+from sitl_plant.physics import OutputValues
+
 _AX = ("n", "e", "d")
 _BODY = ("x", "y", "z")
 
@@ -95,7 +97,7 @@ class RunLog:
             self._fh = None
 
 
-def lumped_disturbances(q_wxyz: Sequence[float], output: tuple, mass_kg: float,
+def lumped_disturbances(q_wxyz: Sequence[float], output: OutputValues, mass_kg: float,
                         inv_j: list[float]) -> tuple[list[float], list[float]]:
     """(d_p NED m/s², d_η FRD rad/s²) as the observers define them — everything but the
     rotors and gravity — from the attitude ``q_wxyz`` (4 floats) and the last physics step's

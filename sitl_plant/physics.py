@@ -189,6 +189,10 @@ class ExternalInputs:
 _EXT_FIELDS = ("force_ned_n", "accel_ned_m_s2", "force_frd_n", "torque_frd_nm",
                "ang_accel_frd_rad_s2", "wind_ned_m_s")
 ZERO_EXTERNAL_VALUES = (0.0,) * 18  # ExternalInputs.zero().values()
+# A PlantOutput's (thrust_n, torque_frd_nm, specific_force_frd_m_s2, ang_accel_frd_rad_s2)
+# as floats: what the per-step logs read (Plant.log_values_of)
+OutputValues = tuple[float, tuple[float, float, float], tuple[float, float, float],
+                     tuple[float, float, float]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,8 +310,13 @@ class Plant:
         :meth:`step`'s)."""
         if pending[0]:
             return self._finish_output(*pending[1])
+        return self._output(*pending[1], forces=self._cached_forces(pending))
+
+    def _cached_forces(self, pending: tuple) -> tuple[float, ...] | None:
+        """The :meth:`_free_forces` that :meth:`specific_force_of` computed for ``pending``
+        (the IMU sampled after that step), else None."""
         last = self._forces_of
-        return self._output(*pending[1], forces=last[1] if last[0] is pending else None)
+        return last[1] if last[0] is pending else None
 
     def step_deferred(self, state: RigidBodyState, cmd: ActuatorCommand, ext: ExternalInputs,
                       dt_s: float) -> tuple[RigidBodyState, tuple]:
@@ -771,20 +780,16 @@ class Plant:
             on_ground=on_ground,
         )
 
-    def log_values_of(self, pending: tuple) -> tuple[float, tuple[float, float, float],
-                                                     tuple[float, float, float],
-                                                     tuple[float, float, float]]:
-        """``(thrust_n, torque_frd_nm, specific_force_frd_m_s2, ang_accel_frd_rad_s2)`` of
-        ``output_of(pending)`` as floats, without building the output (the per-step logs'
-        path: the same arithmetic, the same bits)."""
+    def log_values_of(self, pending: tuple) -> OutputValues:
+        """:data:`OutputValues` of ``output_of(pending)``, without building the output (the
+        per-step logs' path: the same arithmetic, the same bits)."""
         if pending[0]:
             o = self._finish_output(*pending[1])
             sf, al = o.specific_force_frd_m_s2.tolist(), o.ang_accel_frd_rad_s2.tolist()
             return o.thrust_n, tuple(o.torque_frd_nm.tolist()), tuple(sf), tuple(al)
         vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, u, c, thrust_n, torque, _ = pending[1]
-        last = self._forces_of
-        f = last[1] if last[0] is pending else self._free_forces(vx, vy, vz, qw, qx, qy, qz,
-                                                                   c, u[0])
+        f = self._cached_forces(pending) or self._free_forces(vx, vy, vz, qw, qx, qy, qz,
+                                                              c, u[0])
         return thrust_n, torque, f[15:18], self._ang_accel(u, wx, wy, wz)
 
     def _ang_accel(self, u: tuple[float, float, float, float], wx: float, wy: float,

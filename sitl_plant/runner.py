@@ -35,7 +35,7 @@ from companion.types import (
 )
 from sitl_plant.logs import RunLog, lumped_disturbances, run_columns
 from sitl_plant.metrics import RunMetrics, compute_metrics
-from sitl_plant.physics import RigidBodyState
+from sitl_plant.physics import OutputValues, RigidBodyState
 from sitl_plant.scenario import Scenario
 from sitl_plant.sim import Simulation
 
@@ -169,7 +169,7 @@ def _log_row(
     ref: TrajectoryPoint,
     est: StateEstimate,
     out: ControlOutput,
-    po: tuple | None,
+    po: OutputValues | None,
     m: float,
     inv_j: list[float],
 ) -> None:

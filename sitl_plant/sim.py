@@ -17,6 +17,7 @@ from companion.types import ActuatorCommand, Measurement
 from sitl_plant.physics import (
     ZERO_EXTERNAL_VALUES,
     ExternalInputs,
+    OutputValues,
     Plant,
     PlantOutput,
     RigidBodyState,
@@ -118,12 +119,9 @@ class Simulation:
         them after the simulation moves on, and must not modify them either."""
         return self._y, self._w, self._ext_values
 
-    def output_values(self) -> tuple[float, tuple[float, float, float],
-                                     tuple[float, float, float],
-                                     tuple[float, float, float]] | None:
-        """``(thrust_n, torque_frd_nm, specific_force_frd_m_s2, ang_accel_frd_rad_s2)`` of
-        :attr:`output` as floats (None before the first step), without building it: the
-        per-step logs' path (:meth:`Plant.log_values_of`)."""
+    def output_values(self) -> OutputValues | None:
+        """:attr:`output` as :data:`~sitl_plant.physics.OutputValues` (None before the first
+        step), without building it: the per-step logs' path (:meth:`Plant.log_values_of`)."""
         if self._pending is None:
             return None
         return self.plant.log_values_of(self._pending)

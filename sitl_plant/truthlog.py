@@ -11,6 +11,7 @@ from __future__ import annotations
 from companion.airframe import Airframe
 from companion.geometry import quat_to_euler_floats
 from sitl_plant.logs import lumped_disturbances
+from sitl_plant.physics import OutputValues
 from sitl_plant.sim import Simulation
 
 _AX = ("n", "e", "d")
@@ -37,7 +38,7 @@ def truth_row(t_s: float, sim: Simulation,
 
 
 def truth_row_of(t_s: float, truth: tuple[list[float], list[float], tuple[float, ...]],
-                 po: tuple | None, q_sp_wxyz: tuple[float, float, float, float] | None,
+                 po: OutputValues | None, q_sp_wxyz: tuple[float, float, float, float] | None,
                  af: Airframe) -> list[float]:
     """:func:`truth_row` of a simulation's :meth:`~Simulation.truth_values` and
     :meth:`~Simulation.output_values` (None before the first physics step), taken at
