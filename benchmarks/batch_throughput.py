@@ -19,6 +19,8 @@ import argparse
 import os
 import statistics
 
+from floors import report
+
 from sitl_plant.montecarlo import LocalExecutor, parse_scale, run_montecarlo
 from sitl_plant.scenario import load_scenario
 
@@ -57,6 +59,9 @@ def main() -> None:
         print(f"{n:>6} {min(ex.workers, n):>7} {rep.wall_s:>8.2f} {rpm:>9.1f} {per_run:>14.3f} "
               f"{cpu:>9.3f} {rpm / base:>6.2f} {os.getloadavg()[0]:>6.2f}"
               + (f"  FAILED seeds {failed}" if failed else ""), flush=True)
+    last = ns[-1]
+    report("batch_1000_min", 1000.0 / rpm, f"N = {last}" if last >= 1000
+           else f"from N = {last}'s {rpm:.0f} runs/min", f"{rpm:.1f} runs/min")
     w = args.workers or os.cpu_count() or 1
     print(f"CPU-bound estimate at the last median CPU/run: {60.0 * w / cpu:.0f} runs/min on "
           f"{w} idle cores; 1000 runs in {1000 * cpu / w / 60.0:.1f} min")

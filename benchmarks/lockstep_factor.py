@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from floors import report
 
 from sitl_plant import flight
 from sitl_plant.scenario import Scenario, load_scenario
@@ -128,11 +129,15 @@ def main() -> int:
     factors = [fly_once(args, sc, out / (args.controller if args.repeat == 1
                                          else f"{args.controller}-{i + 1}"))
                for i in range(args.repeat)]
+    whole, fly = np.median([f[0] for f in factors]), np.median([f[1] for f in factors])
     if args.repeat > 1:
-        whole, fly = np.median([f[0] for f in factors]), np.median([f[1] for f in factors])
         print(f"median of {args.repeat} flights: whole flight {whole:.2f}x, FLY part "
               f"{fly:.2f}x real time (each: "
               + ", ".join(f"{a:.2f}/{b:.2f}" for a, b in factors) + ")")
+    report("lockstep_factor", float(whole),
+           ("direct" if args.direct else "through the bridge")
+           + (f", pinned ({args.pin})" if args.pin else ""),
+           f"whole flight, median of {args.repeat}; FLY part {fly:.2f}×")
     return 0
 
 

@@ -17,6 +17,8 @@ import argparse
 import statistics
 import time
 
+from floors import report
+
 from sitl_plant.runner import run_inproc
 from sitl_plant.scenario import load_scenario
 
@@ -42,6 +44,8 @@ def main() -> None:
     print(f"median: {med:.3f} wall s ({med_cpu:.3f} CPU s) for {sc.run.duration_s:.1f} sim s "
           f"= {sc.run.duration_s / med:.1f}x real time ({sc.run.duration_s / med_cpu:.1f}x "
           f"per CPU s) ({args.scenario}/{args.controller})")
+    report("inproc_factor", sc.run.duration_s / med, "",
+           f"median of {args.runs}: {med:.3f} s wall for {sc.run.duration_s:g} s")
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from floors import report
 from host_stalls import StallProbe, in_stall
 
 from mavlink_bridge.connection import TIMING_ENV
@@ -280,6 +281,12 @@ def main() -> int:
           f"p50 {pct(ls, 50):.3f}  p99 {pct(ls, 99):.3f}  max {np.max(ls):.3f}")
     print(f"latency sample published → command read by the plant's loop (ms): "
           f"p50 {pct(lr, 50):.3f}  p99 {pct(lr, 99):.3f}  max {np.max(lr):.3f}")
+    variant = ("direct" if args.direct else "through the bridge") + (
+        f", CPUs {args.cpus}" if args.cpus else "") + (
+        f", SCHED_FIFO {args.rt_priority}" if args.rt_priority else "")
+    report("realtime_p99_ms", pct(lr, 99), variant, f"max {np.max(lr):.2f} ms")
+    report("realtime_dropped_per_10k", dropped * per10k, variant,
+           f"{dropped} in {n_steps} steps")
     print(f"plant steps without a new command: {dropped} ({dropped * per10k:.1f} per 10 000); "
           f"companion cycles late (> 1.5 periods): {late_c} "
           f"({late_c * 10000.0 / max(gaps.size, 1):.1f} per 10 000)")

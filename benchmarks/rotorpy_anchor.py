@@ -18,6 +18,7 @@ import argparse
 import time
 
 import numpy as np
+from floors import report
 
 from companion.airframe import load_airframe
 from sitl_plant.physics import ExternalInputs, Plant, RigidBodyState
@@ -82,6 +83,9 @@ def main() -> None:
               f"drift {drift:.1e} m")
     print(f"ratio ours/RotorPy: Plant.step {t_theirs / t_ours:.1f}x, "
           f"flat_step {t_theirs / t_flat:.1f}x")
+    rate = f"RotorPy {n / t_theirs:.0f} steps/s"
+    report("rotorpy_ratio", t_theirs / t_ours, "Plant.step", rate)
+    report("rotorpy_ratio", t_theirs / t_flat, "flat_step (what Simulation runs)", rate)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from floors import ENV, read_results, summary_markdown, summary_rows
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -39,6 +41,8 @@ def main() -> int:
     out = args.out or HERE.parent / "runs" / time.strftime("bench-%Y%m%dT%H%M%SZ", time.gmtime())
     out.mkdir(parents=True, exist_ok=True)
     rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    results = out / "results.jsonl"  # each benchmark's headline figures (floors.report)
+    results.write_text("", encoding="utf-8")
     plan = [
         ("step_costs", []),
         ("plant_costs", []),
@@ -78,7 +82,8 @@ def main() -> int:
             fh.write(f"# {' '.join(cmd)}\n# load before: {_load()}\n")
             fh.flush()
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                    text=True, env=dict(os.environ, MPLBACKEND="Agg"))
+                                    text=True, env=dict(os.environ, MPLBACKEND="Agg",
+                                                        **{ENV: str(results)}))
             assert proc.stdout is not None
             for line in proc.stdout:
                 sys.stdout.write(line)
@@ -88,7 +93,10 @@ def main() -> int:
             fh.write(f"# exit {rc}, {time.monotonic() - t0:.1f} s wall, load after: {_load()}\n")
         if rc != 0:
             failed.append(name)
-    print(f"\noutputs in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    table = summary_markdown(summary_rows(read_results(results)))
+    (out / "summary.md").write_text(table, encoding="utf-8")
+    print(f"\nagainst the floors (also in {out / 'summary.md'}):\n{table}")
+    print(f"outputs in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0
 
 

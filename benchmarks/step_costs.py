@@ -14,6 +14,7 @@ import argparse
 import time
 
 import numpy as np
+from floors import report
 
 from companion.control.ndob import position_init, position_step, thrust_vector_to_attitude
 from companion.control.pid import PidState, pid_cascade_step
@@ -132,6 +133,9 @@ def main() -> None:
     print(f"{'step':<66}{'median µs':>10}{'p99 µs':>10}")
     for name, (med, p99) in results.items():
         print(f"{name:<66}{med:>10.1f}{p99:>10.1f}")
+    report("ndob_step_us",
+           results["NDOB cascade step (both loops, attitude extraction, allocation)"][0])
+    report("ekf_step_us", results["EKF step (predict + updates of one control interval)"][0])
 
 
 if __name__ == "__main__":
