@@ -196,10 +196,8 @@ def main() -> None:
     if wait_s > 0.0:
         streams += f", {args.wait} {args.wait_us:g} µs before each"
     to_cmd = cycle * 1e6
-    variant = ("alone" if args.alone else "with the plant") + (
-        ", all streams" if args.all_streams else "") + (
-        f", {args.wait} {args.wait_us:g} µs before each" if wait_s > 0.0 else "")
-    report("companion_cycle_p99_us", float(np.percentile(to_cmd, 99)), variant,
+    report("companion_cycle_p99_us", float(np.percentile(to_cmd, 99)),
+           streams if args.alone else f"with the plant, {streams}",
            f"p50 {np.percentile(to_cmd, 50):.0f} µs")
     for what, v in (("to the command", cycle), ("whole step", whole)):
         us = v * 1e6

@@ -621,13 +621,17 @@ def test_flood_of_10000_messages_in_one_second_in_flight():
             M.MAVLink_param_request_list_message(1, 1),
             M.MAVLink_mission_request_list_message(1, 1, 0),
             M.MAVLink_mission_count_message(1, 1, 65535, 0), bad_att, bad_pos]
+    def timed_step() -> tuple[float, list]:
+        """One plant step: its CPU time (other processes do not count) and what came."""
+        t = time.thread_time()
+        got = stepped(r, "plant", 1)
+        return time.thread_time() - t, got
+
     def quiet(n: int) -> list[float]:
         out = []
         for _ in range(n):
             r.companion.send(r.hold_setpoint())
-            t = time.thread_time()
-            stepped(r, "plant", 1)
-            out.append(time.thread_time() - t)
+            out.append(timed_step()[0])
         return out
 
     quiet_costs = quiet(100)
@@ -642,9 +646,8 @@ def test_flood_of_10000_messages_in_one_second_in_flight():
             r.gcs.transport.send(rng.bytes(int(rng.integers(1, 60))))
             sent += 2
         r.companion.send(r.hold_setpoint())
-        t = time.thread_time()  # CPU time: other processes on the machine do not count
-        got = stepped(r, "plant", 1)
-        costs.append(time.thread_time() - t)
+        cost, got = timed_step()
+        costs.append(cost)
         acks += len(of(got, "COMMAND_ACK"))
     TALLY.inputs["plant"] += sent
     assert sent == 10_000
