@@ -41,11 +41,26 @@ def ensure_venv() -> None:
     STAMP.write_text(_stamp_text())
 
 
+PACKAGES = ("companion", "sitl_plant", "mavlink_bridge")
+
+
+def compile_packages() -> None:
+    """Byte-compile the project's packages (a no-op when the .pyc files are current).
+
+    With PYTHONDONTWRITEBYTECODE set (as on CI machines and sandboxes), the import system never
+    writes .pyc files, so every process a flight or a test starts would compile the packages
+    again (~0.5 s a process start here); compileall writes them regardless. A stale .pyc is
+    never used: Python checks it against the source's mtime and size."""
+    subprocess.run([str(BIN / "python"), "-m", "compileall", "-q", "-j", "0",
+                    *(str(ROOT / p) for p in PACKAGES)], cwd=ROOT, check=False)
+
+
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("test", "run", "bench"):
         print(__doc__)
         return 2
     ensure_venv()
+    compile_packages()
     env = dict(os.environ, MPLBACKEND="Agg")
     if argv[0] == "test":
         lint = subprocess.run([str(BIN / "ruff"), "check", str(ROOT)], cwd=ROOT, env=env)
