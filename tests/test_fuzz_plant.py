@@ -11,6 +11,7 @@ campaign reported in docs/reliability.md (tools/fuzz_campaign.py prints the tall
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import numpy as np
@@ -595,18 +596,22 @@ def test_impossible_items_hand_written():
 # ------------------------------------------------------------------------------------------
 
 
+# a flooded step's calls over a quiet step's: 4.21 (3751 / 891), the same in every run
+RATIO_BOUND = 5.0
+
+
 def test_flood_of_10000_messages_in_one_second_in_flight():
     """10 000 frames in 1 s of simulation (40 per 4 ms step, mixed: garbage, commands,
     parameter and mission requests, invalid setpoints) on both links while hovering in
     OFFBOARD: every command is answered, the vehicle holds its position, and a flooded
-    step costs a bounded multiple of a quiet one (CPU time, the plant's and the two
-    clients' decoding of the answers included; quiet steps measured just before and after).
+    step does a bounded multiple of a quiet one's work (quiet steps just before and after;
+    the plant's step and the two clients' decoding of the answers included).
 
-    The bound is a ratio, not the 4 ms step budget itself: an absolute CPU time in a unit
-    test moves with the machine and the suite's heap (mean 1.6 ms on one machine, 4.7 ms
-    in a whole-suite run on a slower one, 1.9 ms alone there). The ratio was 3.8 alone
-    and is held under 6: a flood handled worse than linearly (a re-parse per frame, an
-    amplified answer) shows in it. The absolute figures go to the tally."""
+    The work is counted, not timed: the Python and C function calls of the step
+    (``sys.setprofile``), the same on any machine for this seed. A CPU-time bound failed
+    whole-suite runs as the machine's load moved it (the ratio 3.8 alone, 10 beside a
+    benchmark); a flood handled worse than linearly (a re-parse per frame, an amplified
+    answer) shows in the count as it did in the time. The CPU times go to the tally."""
     r = rig("air")
     pos0 = r.proc.sim.state.pos_ned_m.copy()
     rng = np.random.default_rng(6)
@@ -621,21 +626,32 @@ def test_flood_of_10000_messages_in_one_second_in_flight():
             M.MAVLink_param_request_list_message(1, 1),
             M.MAVLink_mission_request_list_message(1, 1, 0),
             M.MAVLink_mission_count_message(1, 1, 65535, 0), bad_att, bad_pos]
-    def timed_step() -> tuple[float, list]:
-        """One plant step: its CPU time (other processes do not count) and what came."""
-        t = time.thread_time()
-        got = stepped(r, "plant", 1)
-        return time.thread_time() - t, got
+    calls = [0]
 
-    def quiet(n: int) -> list[float]:
+    def count(_frame: object, event: str, _arg: object) -> None:
+        if event in ("call", "c_call"):
+            calls[0] += 1
+
+    def counted_step() -> tuple[int, float, list]:
+        """One plant step: the calls it made, its CPU time (this thread's) and what came."""
+        calls[0] = 0
+        t = time.thread_time()
+        sys.setprofile(count)
+        try:
+            got = stepped(r, "plant", 1)
+        finally:
+            sys.setprofile(None)
+        return calls[0], time.thread_time() - t, got
+
+    def quiet(n: int) -> list[int]:
         out = []
         for _ in range(n):
             r.companion.send(r.hold_setpoint())
-            out.append(timed_step()[0])
+            out.append(counted_step()[0])
         return out
 
-    quiet_costs = quiet(100)
-    costs = []
+    quiet_calls = quiet(100)
+    flood_calls, costs = [], []
     sent = commands = 0
     acks = 0
     for _ in range(250):
@@ -646,7 +662,8 @@ def test_flood_of_10000_messages_in_one_second_in_flight():
             r.gcs.transport.send(rng.bytes(int(rng.integers(1, 60))))
             sent += 2
         r.companion.send(r.hold_setpoint())
-        cost, got = timed_step()
+        n_calls, cost, got = counted_step()
+        flood_calls.append(n_calls)
         costs.append(cost)
         acks += len(of(got, "COMMAND_ACK"))
     TALLY.inputs["plant"] += sent
@@ -655,13 +672,13 @@ def test_flood_of_10000_messages_in_one_second_in_flight():
     tel = r.tel
     assert tel.armed and tel.custom_mode == 6 << 16
     assert np.linalg.norm(r.proc.sim.state.pos_ned_m - pos0) < 0.3
-    quiet_costs += quiet(100)
+    quiet_calls += quiet(100)
+    ratio = float(np.mean(flood_calls) / np.mean(quiet_calls))
     mean_ms, p99_ms = 1e3 * np.mean(costs), 1e3 * np.percentile(costs, 99)
-    quiet_ms = 1e3 * np.mean(quiet_costs)
-    ratio = mean_ms / quiet_ms
-    TALLY.outcomes[f"plant: flood step CPU mean {mean_ms:.2f} ms p99 {p99_ms:.2f} ms, "
-                   f"quiet {quiet_ms:.2f} ms, ratio {ratio:.1f}"] += 1
-    assert ratio < 6.0, (mean_ms, p99_ms, quiet_ms)
+    TALLY.outcomes[f"plant: flood step {np.mean(flood_calls):.0f} calls, quiet "
+                   f"{np.mean(quiet_calls):.0f} (ratio {ratio:.1f}); flood step CPU (profiled) "
+                   f"mean {mean_ms:.2f} ms p99 {p99_ms:.2f} ms"] += 1
+    assert ratio < RATIO_BOUND, (np.mean(flood_calls), np.mean(quiet_calls))
 
 
 def test_all_message_types_once_each():
