@@ -62,6 +62,21 @@ def _add_mul_sparse_right_t(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> No
                     out[i, k] += x[i, j] * akj
 
 
+def _add_mul_sparse_right_t_rows(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> None:
+    """:func:`_add_mul_sparse_right_t` for a square ``out``, with the same sums in the same
+    order, its inner loop along rows (contiguous: vectorised) instead of down columns: on
+    ``outᵀ += a xᵀ``, worked on transposed copies."""
+    xt = x.T.copy()
+    ot = out.T.copy()
+    for k in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            akj = a[k, j]
+            if akj != 0.0:
+                for i in range(xt.shape[1]):
+                    ot[k, i] += xt[j, i] * akj
+    out[:, :] = ot.T
+
+
 def _apply(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray,
            gate: float, res: np.ndarray) -> bool:
     """Kalman update in place (the arithmetic of ekf._Filter.apply); res ← (applied, NIS)."""
@@ -91,18 +106,24 @@ def _apply(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.nda
     b = np.empty((m, n + 1))
     b[:, :n] = hp
     b[:, n] = y
+    # (each row at once, along the columns: the same operations in the same order as column
+    # by column, with the inner loops contiguous)
     for i in range(m):
+        for k in range(i):
+            lik = L[i, k]
+            for c in range(n + 1):
+                b[i, c] -= lik * b[k, c]
+        d = L[i, i]
         for c in range(n + 1):
-            t = b[i, c]
-            for k in range(i):
-                t -= L[i, k] * b[k, c]
-            b[i, c] = t / L[i, i]
+            b[i, c] /= d
     for i in range(m - 1, -1, -1):
+        for k in range(i + 1, m):
+            lki = L[k, i]
+            for c in range(n + 1):
+                b[i, c] -= lki * b[k, c]
+        d = L[i, i]
         for c in range(n + 1):
-            t = b[i, c]
-            for k in range(i + 1, m):
-                t -= L[k, i] * b[k, c]
-            b[i, c] = t / L[i, i]
+            b[i, c] /= d
     nis = 0.0
     for i in range(m):
         nis += y[i] * b[i, n]
@@ -119,14 +140,21 @@ def _apply(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.nda
         for i in range(m):
             t += y[i] * b[i, j]
         x[j] += t
+    # P[r, c] −= Σᵢ hp[i, r] b[i, c] (i ascending, from 0), a row at a time (contiguous)
+    acc = np.empty(n)
     for r in range(n):
-        for c in range(n):
-            if 18 <= r < 21 and 18 <= c < 21:
-                continue
-            t = 0.0
-            for i in range(m):
-                t += hp[i, r] * b[i, c]
-            P[r, c] -= t
+        acc[:] = 0.0
+        for i in range(m):
+            h = hp[i, r]
+            for c in range(n):
+                acc[c] += h * b[i, c]
+        if 18 <= r < 21:
+            for c in range(n):
+                if not 18 <= c < 21:
+                    P[r, c] -= acc[c]
+        else:
+            for c in range(n):
+                P[r, c] -= acc[c]
     res[0] = 1.0
     return True
 
@@ -226,7 +254,7 @@ def _predict(x: np.ndarray, P: np.ndarray, u: np.ndarray, dt: float, Q: np.ndarr
             F[r, 6 + c] = blk[c] * hdt2
             F[3 + r, 6 + c] = blk[c] * dt
     out = Q.copy()  # F P Fᵀ + Q
-    _add_mul_sparse_right_t(_mul_sparse_left(F, P), F, out)
+    _add_mul_sparse_right_t_rows(_mul_sparse_left(F, P), F, out)
     return out
 
 
@@ -328,7 +356,8 @@ def kernel() -> Callable[..., Any]:
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # The helpers first, so that the kernel's source calls their compiled versions.
-    for name in ("_wrap", "_mul_sparse_left", "_add_mul_sparse_right_t", "_apply",
+    for name in ("_wrap", "_mul_sparse_left", "_add_mul_sparse_right_t",
+                 "_add_mul_sparse_right_t_rows", "_apply",
                  "_euler_rate_terms", "_rot_terms", "_predict"):
         g[name] = jit(g[name])
     return jit(_kernel_py)
