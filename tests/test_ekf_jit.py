@@ -155,3 +155,23 @@ def test_a_flight_stays_together():
     assert float(np.max(np.abs(ref.err - got.err))) < 1e-9
     assert _close(ref.final.P, got.final.P) < 1e-9
     assert ref.final.n_att_applied == got.final.n_att_applied == 2500
+
+
+def test_row_wise_product_is_bitwise_the_column_wise_one():
+    """The prediction's (F P) Fᵀ runs along rows (vectorised) but takes each entry's sum in
+    the column-wise loop's order: the same bits, on a sparse factor with F's shape (the
+    identity plus scattered entries) and on a dense one."""
+    from companion.estimation import ekf_jit  # noqa: PLC0415 - after kernel() compiled them
+
+    ekf_jit.kernel()
+    rng = np.random.default_rng(14)
+    for density in (0.15, 1.0):
+        for _ in range(20):
+            x = rng.normal(size=(N_X, N_X))
+            a = np.eye(N_X) + rng.normal(size=(N_X, N_X)) * (rng.random((N_X, N_X)) < density)
+            q = rng.normal(size=(N_X, N_X))
+            cols, rows = q.copy(), q.copy()
+            ekf_jit._add_mul_sparse_right_t(x, a, cols)
+            ekf_jit._add_mul_sparse_right_t_rows(x, a, rows)
+            np.testing.assert_array_equal(rows, cols)
+            assert not np.array_equal(rows, q)

@@ -63,9 +63,9 @@ def _add_mul_sparse_right_t(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> No
 
 
 def _add_mul_sparse_right_t_rows(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> None:
-    """:func:`_add_mul_sparse_right_t` for a square ``out``, with the same sums in the same
-    order, its inner loop along rows (contiguous: vectorised) instead of down columns: on
-    ``outᵀ += a xᵀ``, worked on transposed copies."""
+    """:func:`_add_mul_sparse_right_t` with the same sums in the same order, its inner loop
+    along rows (contiguous: vectorised) instead of down columns: ``outᵀ += a xᵀ``, worked on
+    transposed copies."""
     xt = x.T.copy()
     ot = out.T.copy()
     for k in range(a.shape[0]):
