@@ -158,20 +158,30 @@ def test_a_flight_stays_together():
 
 
 def test_row_wise_product_is_bitwise_the_column_wise_one():
-    """The prediction's (F P) Fᵀ runs along rows (vectorised) but takes each entry's sum in
-    the column-wise loop's order: the same bits, on a sparse factor with F's shape (the
-    identity plus scattered entries) and on a dense one."""
-    from companion.estimation import ekf_jit  # noqa: PLC0415 - after kernel() compiled them
+    """The kernel's out += x aᵀ runs along rows (vectorised) but takes each entry's sum in
+    the order of the plain column-wise loop written here: the same bits, on a sparse factor
+    with F's shape (the identity plus scattered entries), on a dense one, and on H P's
+    shapes (6 × 24 against a 6 × 24 factor, into 6 × 6)."""
+    from companion.estimation import ekf_jit  # noqa: PLC0415 - after kernel() compiled it
+
+    def reference(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> None:
+        for k in range(a.shape[0]):
+            for j in range(a.shape[1]):
+                if a[k, j] != 0.0:
+                    for i in range(x.shape[0]):
+                        out[i, k] += x[i, j] * a[k, j]
 
     ekf_jit.kernel()
     rng = np.random.default_rng(14)
-    for density in (0.15, 1.0):
-        for _ in range(20):
-            x = rng.normal(size=(N_X, N_X))
-            a = np.eye(N_X) + rng.normal(size=(N_X, N_X)) * (rng.random((N_X, N_X)) < density)
-            q = rng.normal(size=(N_X, N_X))
-            cols, rows = q.copy(), q.copy()
-            ekf_jit._add_mul_sparse_right_t(x, a, cols)
-            ekf_jit._add_mul_sparse_right_t_rows(x, a, rows)
-            np.testing.assert_array_equal(rows, cols)
-            assert not np.array_equal(rows, q)
+    for m, k, density in ((N_X, N_X, 0.15), (N_X, N_X, 1.0), (6, 6, 0.2)):
+        for _ in range(10):
+            x = rng.normal(size=(m, N_X))
+            a = rng.normal(size=(k, N_X)) * (rng.random((k, N_X)) < density)
+            if k == N_X:
+                a += np.eye(N_X)
+            q = rng.normal(size=(m, k))
+            want, got = q.copy(), q.copy()
+            reference(x, a, want)
+            ekf_jit._add_mul_sparse_right_t(x, a, got)
+            np.testing.assert_array_equal(got, want)
+            assert not np.array_equal(got, q)

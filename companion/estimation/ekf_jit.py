@@ -53,19 +53,11 @@ def _mul_sparse_left(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _add_mul_sparse_right_t(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> None:
-    """out += x @ aᵀ for a dense ``x`` (m, n) and a sparse ``a`` (k, n); ``out`` (m, k)."""
-    for k in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            akj = a[k, j]
-            if akj != 0.0:
-                for i in range(x.shape[0]):
-                    out[i, k] += x[i, j] * akj
+    """out += x @ aᵀ for a dense ``x`` (m, n) and a sparse ``a`` (k, n); ``out`` (m, k).
 
-
-def _add_mul_sparse_right_t_rows(x: np.ndarray, a: np.ndarray, out: np.ndarray) -> None:
-    """:func:`_add_mul_sparse_right_t` with the same sums in the same order, its inner loop
-    along rows (contiguous: vectorised) instead of down columns: ``outᵀ += a xᵀ``, worked on
-    transposed copies."""
+    Worked as outᵀ += a xᵀ on transposed copies, so that the inner loop runs along rows
+    (contiguous: vectorised) rather than down columns; each entry's sum is taken in the
+    same order as column by column (j ascending), so the result is the same to the bit."""
     xt = x.T.copy()
     ot = out.T.copy()
     for k in range(a.shape[0]):
@@ -254,7 +246,7 @@ def _predict(x: np.ndarray, P: np.ndarray, u: np.ndarray, dt: float, Q: np.ndarr
             F[r, 6 + c] = blk[c] * hdt2
             F[3 + r, 6 + c] = blk[c] * dt
     out = Q.copy()  # F P Fᵀ + Q
-    _add_mul_sparse_right_t_rows(_mul_sparse_left(F, P), F, out)
+    _add_mul_sparse_right_t(_mul_sparse_left(F, P), F, out)
     return out
 
 
@@ -356,8 +348,7 @@ def kernel() -> Callable[..., Any]:
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # The helpers first, so that the kernel's source calls their compiled versions.
-    for name in ("_wrap", "_mul_sparse_left", "_add_mul_sparse_right_t",
-                 "_add_mul_sparse_right_t_rows", "_apply",
+    for name in ("_wrap", "_mul_sparse_left", "_add_mul_sparse_right_t", "_apply",
                  "_euler_rate_terms", "_rot_terms", "_predict"):
         g[name] = jit(g[name])
     return jit(_kernel_py)
