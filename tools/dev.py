@@ -47,7 +47,7 @@ PACKAGES = ("companion", "sitl_plant", "mavlink_bridge")
 def compile_packages() -> None:
     """Byte-compile the project's packages (a no-op when the .pyc files are current).
 
-    With PYTHONDONTWRITEBYTECODE set (as on CI machines and sandboxes), the import system never
+    With PYTHONDONTWRITEBYTECODE set (as on this project's machines), the import system never
     writes .pyc files, so every process a flight or a test starts would compile the packages
     again (~0.5 s a process start here); compileall writes them regardless. A stale .pyc is
     never used: Python checks it against the source's mtime and size."""
