@@ -22,6 +22,7 @@ import re
 import signal
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -256,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     from mavlink_bridge.router import (
         ImpairedTransport,
         Router,
+        RouterSnapshot,
         format_snapshot,
         link_seed,
         write_json_atomic,
@@ -310,15 +312,25 @@ def main(argv: list[str] | None = None) -> int:
     def _stop(signum: int, _frame: object) -> None:
         stopping["flag"] = True
 
-    def _report(final: bool) -> None:
-        snap = router.snapshot()
-        if args.stats_interval > 0 or final:
-            print(format_snapshot(snap), flush=True)
-        if args.stats_file:
-            try:
+    # The statistics go out on a thread of their own, as the plant's logs do: the atomic
+    # write ends in an fsync, which took 1.3-5.6 ms on this project's machines and, in the
+    # routing loop, held the frames of a 250 Hz loop past their step every 5 s
+    # (docs/performance.md, "Session 15"). The loop only takes the snapshot (~0.2 ms).
+    reporter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bridge-stats")
+
+    def _write_report(snap: RouterSnapshot, final: bool) -> None:
+        try:
+            if args.stats_interval > 0 or final:
+                print(format_snapshot(snap), flush=True)
+            if args.stats_file:
                 write_json_atomic(args.stats_file, snap.to_json())
-            except OSError as exc:
-                _log(f"mavlink-bridge: cannot write {args.stats_file}: {exc}")
+        except OSError as exc:
+            _log(f"mavlink-bridge: cannot write {args.stats_file or 'statistics'}: {exc}")
+        except Exception as exc:  # off the loop, nobody else would see it: said, not lost
+            _log(f"mavlink-bridge: statistics not written: {exc!r}")
+
+    def _report(final: bool) -> None:
+        reporter.submit(_write_report, router.snapshot(), final)
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     _log("mavlink-bridge: " + ", ".join(
@@ -329,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     end = clock() + args.duration if args.duration is not None else float("inf")
     interval = args.stats_interval if args.stats_interval > 0 else float("inf")
     next_report = clock() + interval
+    reporter.submit(int)  # the thread starts now, not in the loop at the first report
     freeze_startup_objects()
     try:
         while not stopping["flag"]:
@@ -341,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
             router.step(min(0.1, end - now, max(next_report - now, 0.0)))
         _report(True)
     finally:
+        reporter.shutdown(wait=True)  # every report written before "stopped"
         if sec.signing is not None or sec.allow_sources is not None:
             for name, conn in conns:
                 _log(security_counters(f"mavlink-bridge: {name}", conn.stats))

@@ -450,6 +450,69 @@ def test_cli_forwards_writes_stats_and_stops_on_sigint(tmp_path):
     assert final["links"]["gcs"]["messages_in"] >= 2  # heartbeat(s) and the command
 
 
+def test_cli_routes_while_a_statistics_write_is_held(tmp_path, monkeypatch):
+    """The statistics file is written off the routing loop: with one write held (an fsync
+    on a busy disk took up to 5.6 ms here; held here for as long as the test likes), frames
+    still go through. In the loop, the held write stopped all forwarding."""
+    import threading
+
+    import mavlink_bridge.router as router_mod
+    from mavlink_bridge import cli
+    from sitl_plant.flight import free_udp_ports
+
+    real_write = router_mod.write_json_atomic
+    learned, writing, release = threading.Event(), threading.Event(), threading.Event()
+
+    def held_write(path, text):
+        if learned.is_set() and not writing.is_set():
+            writing.set()
+            release.wait(5.0)
+        real_write(path, text)
+
+    monkeypatch.setattr(router_mod, "write_json_atomic", held_write)
+    pa, pg = free_udp_ports(2)
+    stats = tmp_path / "bridge.json"
+    result: dict[str, int] = {}
+
+    def drive() -> None:
+        autopilot, gcs = _udp_client(pa, 1, 1), _udp_client(pg, 255, 190)
+        try:
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and _wait(gcs, "HEARTBEAT", 0.05) is None:
+                heartbeat(autopilot)
+                heartbeat(gcs, 6)
+            learned.set()
+            if not writing.wait(5.0):
+                return
+            while gcs.poll(0.02):  # what was forwarded before the write began
+                pass
+            n = 0
+            for _ in range(10):  # 0.5 s with the write held
+                heartbeat(autopilot)
+                if _wait(gcs, "HEARTBEAT", 0.05) is not None:
+                    n += 1
+            result["during"] = n
+        finally:
+            release.set()
+            autopilot.transport.close()
+            gcs.transport.close()
+
+    helper = threading.Thread(target=drive)
+    helper.start()
+    try:
+        code = cli.main(["--autopilot", f"udpin://127.0.0.1:{pa}", "--endpoint",
+                         f"gcs=udpin://127.0.0.1:{pg}", "--stats-interval", "0.2",
+                         "--stats-file", str(stats), "--duration", "3"])
+    finally:
+        release.set()
+        helper.join(10.0)
+    assert code == 0
+    assert writing.is_set(), "no statistics write began after the peers were learned"
+    assert result.get("during", 0) >= 8, result  # forwarded while the write was held
+    final = json.loads(stats.read_text())  # the last report, written before main returned
+    assert final["links"]["gcs"]["messages_out"] >= 10
+
+
 def test_cli_port_in_use_and_bad_arguments_exit_2():
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     busy.bind(("127.0.0.1", 0))
