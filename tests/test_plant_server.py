@@ -281,66 +281,6 @@ def test_lockstep_tick_goes_out_with_the_peers_telemetry_before_the_gcs_is_serve
     assert "HEARTBEAT" in got_gcs
 
 
-def test_in_real_time_the_offboard_link_is_served_before_the_ground_station():
-    """Without a lockstep peer, the link the offboard setpoints come in on is written first,
-    before the ground station's telemetry is packed: its sample does not wait for the GCS
-    link's streams. Before any setpoint, the links go in their own order (GCS first here)."""
-    clock = {"t": 0.0, "step": 0}
-    wire: list[tuple[int, str, bytes, int]] = []  # (step, link, datagram, GCS frames packed)
-    gcs_plant, gcs_far = MemoryTransport.pair(clock=lambda: clock["t"])
-    ob_plant, ob_peer = MemoryTransport.pair(clock=lambda: clock["t"])
-    peer = MavConnection(ob_peer, system_id=1, component_id=191)
-    gcs = MavConnection(gcs_far, system_id=255, component_id=190)
-
-    def recorded(name, transport):
-        send = transport.send
-
-        def rec(data: bytes) -> None:
-            wire.append((clock["step"], name, bytes(data), proc.server.links[0].conn.mav.seq))
-            send(data)
-        transport.send = rec
-        return transport
-
-    proc = PlantProcess("sitl", [LinkSpec("gcs", "memory", "normal", True),
-                                 LinkSpec("onboard", "memory", "onboard")],
-                        home=GeoPoint(*PX4_HOME),
-                        transports={"gcs": recorded("gcs", gcs_plant),
-                                    "onboard": recorded("onboard", ob_plant)},
-                        log=lambda s: None)
-    first_setpoint = 60
-    try:
-        for k in range(160):
-            clock["step"] = k
-            if k >= first_setpoint:  # an attitude setpoint each step, read at the next
-                peer.send(M.MAVLink_set_attitude_target_message(
-                    k * 4, 1, 1, 0b00000111, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.2))
-            proc.control_step()
-            clock["t"] = proc.time_s
-            peer.poll(0.0)
-            gcs.poll(0.0)
-        assert proc.server.offboard_setpoints >= 90
-        assert proc.server.offboard_link == "onboard"
-    finally:
-        proc.close()
-
-    def gcs_after_onboard(steps: range) -> list[bool]:
-        """For each step of ``steps`` that wrote to both links: was the GCS's first frame
-        packed after the onboard datagram went out?"""
-        out = []
-        for k in steps:
-            ob = [seq for step, name, _, seq in wire if step == k and name == "onboard"]
-            gd = [data for step, name, data, _ in wire if step == k and name == "gcs"]
-            if ob and gd:
-                out.append(gd[0][4] == ob[0])
-        return out
-
-    before = gcs_after_onboard(range(5, first_setpoint))
-    after = gcs_after_onboard(range(first_setpoint + 2, 160))
-    assert len(before) >= 10 and len(after) >= 10, (len(before), len(after))
-    assert not any(before)  # the GCS link first, as listed
-    assert all(after)  # the offboard controller's link first
-
-
 def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
     """The server's snapshot builds the autopilot's whole Telemetry only when a message
     needs more than the kinematic and geodetic fields: every stream message is the same as

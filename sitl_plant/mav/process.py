@@ -277,10 +277,7 @@ class PlantProcess:
                  srv.state.q_sp_wxyz) if self.truth is not None else None
         self.pending = self.sim.advance(cmd, self.every)
         if self.peer is None:
-            # the offboard controller's link first: its sample must not wait while the ground
-            # links' 1 Hz and 10 Hz streams are packed (~1 ms at whole seconds), which made
-            # the answer miss the next step in real time (docs/performance.md, "Session 15")
-            srv.publish(t, events, first=(srv.offboard_link,) if srv.offboard_link else ())
+            srv.publish(t, events)
         else:
             # the peer's links first, with the tick: the peer steps while the others are served
             srv.publish(t, events, first=self._peer_links, then=self._tick_at(t))

@@ -202,11 +202,8 @@ class AutopilotServer:
         # logic of the process; it clears the list.
         self.timesync_replies: list[tuple[int, int, int, str]] = []
         self.offboard_setpoints = 0  # offboard setpoints taken (the real-time catch-up)
-        # the link the last offboard setpoint came in on: served first (publish's ``first``)
-        self.offboard_link: str | None = None
         # benchmarks/realtime_loop.py only (NDOB_TIMING_DIR set): "p" rows (sim time, ATTITUDE
-        # time_boot_ms or -1, monotonic wall time after the step's telemetry went out: of the
-        # links served first, if any, the offboard controller's or lockstep peer's) and
+        # time_boot_ms or -1, monotonic wall time after the step's telemetry went out) and
         # "c" rows (sim time, frame seq, monotonic wall time an offboard setpoint was read)
         self._timing = timing_log("plant")
 
@@ -316,7 +313,6 @@ class AutopilotServer:
                 if target is not None:
                     self.state = self.autopilot.set_offboard(self.state, target, t_s=now_s)
                     self.offboard_setpoints += 1
-                    self.offboard_link = link.name
             except ValueError as exc:
                 link.stats["rejected"] += 1
                 self.statustext(M.MAV_SEVERITY_WARNING, f"setpoint rejected: {exc}"[:50])
@@ -463,7 +459,6 @@ class AutopilotServer:
             link.conn.hold()
         unwritten = links
         built: dict[int, Any] = {}  # one message per id and step, packed for each link
-        sent_at = None
         try:
             snap, changed = self._publish_common(now_s, events)
             for link in now:
@@ -473,8 +468,6 @@ class AutopilotServer:
             if later:
                 for link in now:
                     link.conn.flush()
-                if self._timing is not None:  # the first links' samples are out now
-                    sent_at = time.monotonic()
                 unwritten = later
                 for link in later:
                     self._serve(link, now_s, snap, changed, built)
@@ -484,7 +477,7 @@ class AutopilotServer:
         if self._timing is not None:
             att = built.get(streams.ATTITUDE)
             self._timing.row("p", now_s, -1 if att is None else att.time_boot_ms,
-                             time.monotonic() if sent_at is None else sent_at)
+                             time.monotonic())
 
     def _publish_common(self, now_s: float, events: list[Any]) -> tuple[Any, bool]:
         """What goes to every link this step (events, STATUSTEXT, parameter and mission
