@@ -110,14 +110,15 @@ def test_a_stagger_spreads_a_links_default_streams_over_the_control_steps():
             s.StreamSchedule("normal", stagger_s=bad)
 
 
-def test_the_plant_staggers_the_ground_links_not_the_companions():
-    """sitl-plant's GCS and API links stagger their default streams by the control step; the
-    companion's onboard link keeps them in step (what it reads first stays as it was)."""
+def test_the_plant_staggers_every_links_default_streams():
+    """sitl-plant's GCS, API and companion links stagger their default streams by the
+    control step (on the companion's link, in step, the 1, 5 and 10 Hz streams all fell on
+    the whole-second step)."""
     from mavlink_bridge.transport import MemoryTransport
     from sitl_plant.autopilot.geo import GeoPoint
     from sitl_plant.mav.process import DEFAULT_LINKS, PX4_HOME, PlantProcess
 
-    assert [spec.stagger for spec in DEFAULT_LINKS] == [True, True, False]
+    assert [spec.stagger for spec in DEFAULT_LINKS] == [True, True, True]
     ends = {spec.name: MemoryTransport.pair()[0] for spec in DEFAULT_LINKS}
     proc = PlantProcess("paper", list(DEFAULT_LINKS), home=GeoPoint(*PX4_HOME), transports=ends,
                         log=lambda line: None)
@@ -126,4 +127,9 @@ def test_the_plant_staggers_the_ground_links_not_the_companions():
     finally:
         proc.close()
     dt = proc.scenario.control_dt_s
-    assert got == {"gcs": dt, "api": dt, "onboard": 0.0}
+    assert got == {"gcs": dt, "api": dt, "onboard": dt}
+    # the companion's link over 2 s: the same messages, at most 3 a step instead of 17
+    for stagger, busiest in ((0.0, 17), (dt, 3)):
+        sched = s.StreamSchedule("onboard", stagger_s=stagger)
+        per_step = [len(sched.due(k * dt)) for k in range(500)]
+        assert max(per_step) == busiest and sum(per_step) == 666

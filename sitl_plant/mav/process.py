@@ -130,15 +130,17 @@ CATCH_UP_BACKLOG = 3.0
 API_STREAM_PHASE_S = 0.008
 
 # PX4 SITL's instances: GCS (normal, → 14550), API/offboard (onboard, → 14540, where MAVSDK
-# listens), payload/companion (onboard, → 14030). The ground links' default streams are
-# staggered one control step apart: their load is spread over the steps (a lockstep plant
-# builds them while its peer steps). The companion's link is not: what it reads first, and
-# when, stays as it was (it asks for its own streams and stops the others).
+# listens), payload/companion (onboard, → 14030). Every link's default streams are staggered
+# one control step apart: their load is spread over the steps (a lockstep plant builds them
+# while its peer steps). On the companion's link, in step, its 1, 5 and 10 Hz streams all fell
+# on the whole-second step: a dozen more messages for the bridge and the companion to decode
+# there, which held the answer ~1 ms and made a real-time step miss it (docs/performance.md,
+# "Session 15"). The streams the companion asks for start when it asks, as before.
 DEFAULT_LINKS = (
     LinkSpec("gcs", "udpout://127.0.0.1:14550", "normal", True, stagger=True),
     LinkSpec("api", "udpout://127.0.0.1:14540", "onboard", phase_s=API_STREAM_PHASE_S,
              stagger=True),
-    LinkSpec("onboard", "udpout://127.0.0.1:14030", "onboard"),
+    LinkSpec("onboard", "udpout://127.0.0.1:14030", "onboard", stagger=True),
 )
 
 
