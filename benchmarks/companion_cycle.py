@@ -30,6 +30,7 @@ import select
 import socket
 import time
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 from floors import report
@@ -39,7 +40,7 @@ from companion.process import Companion, CompanionConfig
 from mavlink_bridge.sched import hold_cpu_latency
 from mavlink_bridge.transport import MemoryTransport
 from sitl_plant.autopilot.geo import GeoPoint
-from sitl_plant.mav.process import PX4_HOME, LinkSpec, PlantProcess
+from sitl_plant.mav.process import DEFAULT_LINKS, PX4_HOME, PlantProcess
 
 DT = 0.004
 
@@ -52,7 +53,8 @@ class CyclePair:
     def __init__(self, mode: str = "motors", *, stop_unread_streams: bool = True) -> None:
         self.k = 0
         a, b = MemoryTransport.pair(clock=self.now)
-        self.proc = PlantProcess("sitl", [LinkSpec("onboard", "memory", "onboard")],
+        # the companion's link as sitl-plant opens it (its mode, stagger), in memory
+        self.proc = PlantProcess("sitl", [replace(DEFAULT_LINKS[2], url="memory")],
                                  home=GeoPoint(*PX4_HOME), transports={"onboard": a},
                                  log=lambda s: None)
         self.comp = Companion(b, CompanionConfig(mode=mode, controller="ndob",
