@@ -20,6 +20,8 @@ Joined on the sequence number, each command gives the latency from the publicati
 sample it answers to (a) its sending by the companion — the loop's latency up to the wire,
 the bridge adds one loopback hop each way — and (b) its reading by the plant's loop, which
 reads between control steps only (so (b) includes the wait for the next plant step).
+The latency and the dropped steps are also split by the sample's step: at a whole second,
+at another tenth, or any other (where the plant's 1, 5 and 10 Hz streams fall due).
 Dropped/late cycles: plant control steps that got no new command since the previous one,
 and companion cycles more than 1.5 periods after the previous one, per 10 000. Companion
 CPU (% of one core) and resident memory from /proc. Floors: p99 ≤ 2 ms, 0 dropped in 10 000,
@@ -36,6 +38,7 @@ them all, which the plant's catch-up absorbs (sitl_plant.mav.process.CATCH_UP_GA
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -219,7 +222,10 @@ def main() -> int:
     reads = [(int(r[2]), float(r[3])) for r in plant if r[0] == "c"]
     # the measured window: the companion's setpoint stream, less 1 s at either end
     w0, w1 = comp[0, 2] + 1.0, comp[-1, 2] - 1.0
-    lat_send, lat_read = [], []
+    # each step's phase in the plant's 1 s stream cycle (0 = the step at a whole second)
+    phase_of = {int(r[2]): round(float(r[1]) / sc.control_dt_s) % round(1.0 / sc.control_dt_s)
+                for r in plant if r[0] == "p" and r[2] != "-1"}
+    lat_send, lat_read, read_phase = [], [], []
     j = 0
     for att_ms, seq, sent, _cycle in comp:
         if not w0 <= sent <= w1:
@@ -235,6 +241,7 @@ def main() -> int:
         lat_send.append(sent - t_pub)
         if k < len(reads) and reads[k][0] == int(seq):
             lat_read.append(reads[k][1] - t_pub)
+            read_phase.append(phase_of[int(att_ms)])
             j = k + 1
     ls, lr = np.array(lat_send) * 1e3, np.array(lat_read) * 1e3
     # plant steps in the window without a new command since the previous step
@@ -299,6 +306,19 @@ def main() -> int:
               f"{max((x.late_s for x in win_stalls), default=0.0) * 1e3:.1f} ms; dropped "
               f"steps in one (or in the period after it): {drop_host} of {dropped} (of all "
               f"steps: {chance:.1f} %); late companion cycles in one: {late_host} of {late_c}")
+    # by the sample's step: at a whole second, at another tenth, or any other (the plant's
+    # 1, 5 and 10 Hz streams fall due on the first two; an unstaggered link's all together)
+    rph, dph = np.array(read_phase), np.round(sims[in_w][:-1][fresh == 0] / period).astype(int)
+    per_s = round(1.0 / period)
+    for name, sel, dsel in (
+            ("whole seconds", rph == 0, dph % per_s == 0),
+            ("other tenths", (rph % (per_s // 10) == 0) & (rph != 0),
+             (dph % (per_s // 10) == 0) & (dph % per_s != 0)),
+            ("other steps", rph % (per_s // 10) != 0, dph % (per_s // 10) != 0)):
+        v = lr[sel]
+        print(f"  samples at {name}: {v.size}, sample → command read p50 "
+              f"{pct(v, 50) if v.size else math.nan:.3f}  max "
+              f"{np.max(v) if v.size else math.nan:.3f} ms; dropped after one: {int(dsel.sum())}")
     print(f"plant step period (ms): p50 {pct(step_gap, 50):.3f}  p99 {pct(step_gap, 99):.3f}  "
           f"max {np.max(step_gap):.3f}")
     print(f"companion cycle (receive+decode, EKF, control, encode+send) (µs): "
