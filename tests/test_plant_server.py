@@ -285,7 +285,8 @@ def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
     """The server's snapshot builds the autopilot's whole Telemetry only when a message
     needs more than the kinematic and geodetic fields: every stream message is the same as
     from the whole Telemetry, before the estimate exists, on the ground and in flight, and
-    the 250 and 50 Hz streams build no whole Telemetry."""
+    the 250 and 50 Hz streams build no whole Telemetry, nor ATTITUDE_TARGET without an
+    attitude setpoint."""
     from sitl_plant.mav import telemetry
     from sitl_plant.mav.telemetry import _BUILDERS, Snapshot
 
@@ -293,6 +294,7 @@ def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
     mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
     light = {streams.ATTITUDE, streams.HIGHRES_IMU, streams.LOCAL_POSITION_NED,
              streams.GLOBAL_POSITION_INT, streams.ATTITUDE_QUATERNION, streams.GPS_RAW_INT}
+    targets: list[bool] = []  # ATTITUDE_TARGET had something to say, per snapshot
     try:
         checked = 0
         for step in range(3):
@@ -314,11 +316,16 @@ def test_the_lazy_telemetry_snapshot_builds_the_same_messages():
                     assert c.pack(mav) == b.pack(mav), c.get_type()
                 if mid in light:  # the 250 and 50 Hz streams: no whole Telemetry built
                     assert fresh._tel is None, mid
+                if mid == streams.ATTITUDE_TARGET:  # nothing to say: nothing built for it
+                    targets.append(b is not None)
+                    if b is None:
+                        assert fresh._tel is None
             if step == 0:
                 r.run(1.0)
                 r.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0)
                 r.command(M.MAV_CMD_NAV_TAKEOFF)
             r.run(3.0)
         assert checked >= 3 * (len(_BUILDERS) - 2)
+        assert targets == [False, True, True]  # disarmed, then the attitude loop running
     finally:
         r.close()

@@ -1948,6 +1948,12 @@ class Autopilot:
         return (self._proj.to_geo(p), state.home_ned_m[2] - float(p[2]),
                 euler_to_quat(np.array(est.euler_rad)))
 
+    @staticmethod
+    def attitude_sp_active(state: AutopilotState) -> bool:
+        """Whether :meth:`telemetry` has an attitude setpoint (``q_sp_wxyz`` not None: the
+        attitude loop runs, armed), without building it."""
+        return state.q_sp_wxyz is not None and state.armed
+
     def telemetry(self, state: AutopilotState) -> Telemetry:
         """Snapshot of what a PX4 reports (estimate-based), at the state's time."""
         t = state.time_s if state.time_s == state.time_s else state.boot_time_s

@@ -211,7 +211,8 @@ class AutopilotServer:
         ap, st = self.autopilot, self.state
         return telemetry.Snapshot.lazy(lambda: ap.telemetry(st), self.imu,
                                        ap.kinematic_telemetry(st),
-                                       lambda: ap.geodetic_telemetry(st))
+                                       lambda: ap.geodetic_telemetry(st),
+                                       ap.attitude_sp_active(st))
 
     # ------------------------------------------------------------------ incoming
     def poll_links(self, now_s: float, ready: Collection[int] | None = None) -> None:

@@ -60,10 +60,11 @@ class Snapshot:
     50 Hz streams), and the whole Telemetry costs ~40 µs."""
 
     __slots__ = ("_tel", "_make", "_geo", "_make_geo", "imu", "time_boot_s", "pos_ned_m",
-                 "vel_ned_m_s", "euler_rad", "omega_frd_rad_s", "alt_amsl_m")
+                 "vel_ned_m_s", "euler_rad", "omega_frd_rad_s", "alt_amsl_m", "attitude_sp")
 
     def __init__(self, tel: Any, imu: ImuSample | None) -> None:
         self._tel, self._make, self.imu = tel, None, imu
+        self.attitude_sp = tel.q_sp_wxyz is not None
         self._geo, self._make_geo = (tel.position, tel.relative_alt_m, tel.q_wxyz), None
         self.time_boot_s, self.pos_ned_m, self.vel_ned_m_s = (tel.time_boot_s, tel.pos_ned_m,
                                                               tel.vel_ned_m_s)
@@ -73,13 +74,17 @@ class Snapshot:
     @classmethod
     def lazy(cls, make: Callable[[], Any], imu: ImuSample | None,
              kinematics: tuple[float, Any, Any, Any, Any, float],
-             geodetic: Callable[[], tuple[Any, float, Any]] | None = None) -> Snapshot:
+             geodetic: Callable[[], tuple[Any, float, Any]] | None = None,
+             attitude_sp: bool = True) -> Snapshot:
         """``make()`` builds the Telemetry when a field needs it; ``kinematics``: its
         (time_boot_s, pos_ned_m, vel_ned_m_s, euler_rad, omega_frd_rad_s,
         position.alt_amsl_m), the same values; ``geodetic()`` its (position, relative_alt_m,
-        q_wxyz), the same values (None: taken from the whole Telemetry)."""
+        q_wxyz), the same values (None: taken from the whole Telemetry). ``attitude_sp``:
+        False if the Telemetry's ``q_sp_wxyz`` is None (the attitude loop is not running),
+        so that ATTITUDE_TARGET, which then says nothing, does not build it."""
         snap = cls.__new__(cls)
         snap._tel, snap._make, snap.imu = None, make, imu
+        snap.attitude_sp = attitude_sp
         snap._geo, snap._make_geo = None, geodetic
         (snap.time_boot_s, snap.pos_ned_m, snap.vel_ned_m_s, snap.euler_rad,
          snap.omega_frd_rad_s, snap.alt_amsl_m) = kinematics
@@ -184,6 +189,8 @@ def _attitude(t: Any) -> Any:
 def _attitude_target(t: Any) -> Any | None:
     """ATTITUDE_TARGET: the attitude loop's setpoint and thrust (none while it is not
     running, e.g. disarmed or in rate control)."""
+    if not t.attitude_sp:  # (known without the whole Telemetry: most steps in motor mode)
+        return None
     q = t.q_sp_wxyz
     if q is None:
         return None
