@@ -223,7 +223,9 @@ def main() -> int:
     # the measured window: the companion's setpoint stream, less 1 s at either end
     w0, w1 = comp[0, 2] + 1.0, comp[-1, 2] - 1.0
     # each step's phase in the plant's 1 s stream cycle (0 = the step at a whole second)
-    phase_of = {int(r[2]): round(float(r[1]) / sc.control_dt_s) % round(1.0 / sc.control_dt_s)
+    period = sc.control_dt_s
+    per_s = round(1.0 / period)
+    phase_of = {int(r[2]): round(float(r[1]) / period) % per_s
                 for r in plant if r[0] == "p" and r[2] != "-1"}
     lat_send, lat_read, read_phase = [], [], []
     j = 0
@@ -258,7 +260,6 @@ def main() -> int:
     drop_t = st[1:][fresh == 0]
     in_steal = sum(1 for t in drop_t if steal.stolen_s(t - 0.05, t) > 0.0)
     cw = comp[(comp[:, 2] >= w0) & (comp[:, 2] <= w1)]
-    period = sc.control_dt_s
     gaps = np.diff(cw[:, 2])
     late_c = int(np.sum(gaps > 1.5 * period))
     if stalls is not None:
@@ -308,12 +309,12 @@ def main() -> int:
               f"steps: {chance:.1f} %); late companion cycles in one: {late_host} of {late_c}")
     # by the sample's step: at a whole second, at another tenth, or any other (the plant's
     # 1, 5 and 10 Hz streams fall due on the first two; an unstaggered link's all together)
-    rph, dph = np.array(read_phase), np.round(sims[in_w][:-1][fresh == 0] / period).astype(int)
-    per_s = round(1.0 / period)
+    rph = np.array(read_phase)
+    dph = np.round(sims[in_w][:-1][fresh == 0] / period).astype(int) % per_s
     for name, sel, dsel in (
-            ("whole seconds", rph == 0, dph % per_s == 0),
+            ("whole seconds", rph == 0, dph == 0),
             ("other tenths", (rph % (per_s // 10) == 0) & (rph != 0),
-             (dph % (per_s // 10) == 0) & (dph % per_s != 0)),
+             (dph % (per_s // 10) == 0) & (dph != 0)),
             ("other steps", rph % (per_s // 10) != 0, dph % (per_s // 10) != 0)):
         v = lr[sel]
         print(f"  samples at {name}: {v.size}, sample → command read p50 "

@@ -2012,8 +2012,7 @@ class Autopilot:
             climb_rate_m_s=-float(v[2]),
             offboard_lost=state.fs_offboard, geofence_breached=state.fs_fence,
             crashed=state.crashed,
-            q_sp_wxyz=None if state.q_sp_wxyz is None or not state.armed
-            else np.array(state.q_sp_wxyz),
+            q_sp_wxyz=np.array(state.q_sp_wxyz) if self.attitude_sp_active(state) else None,
         )
 
 
