@@ -6,7 +6,8 @@
 Each benchmark runs as its own process (a fresh interpreter: no benchmark warms another's
 caches) with its default arguments; its output is echoed and written to DIR/<name>.txt as it
 comes, with the load average before and after (the machine is shared: compare figures
-within one run). ``--full`` adds the long ones: batch throughput with N = 1000 (about 10 min
+within one run); DIR/machine.txt records the machine's settings first (benchmarks/
+machine.py). ``--full`` adds the long ones: batch throughput with N = 1000 (about 10 min
 on 2 idle cores). ``--rt-priority N`` runs the real-time loop under SCHED_FIFO. The soak
 (benchmarks/soak.py, 15 min) is an issue-6 figure and is run on its own.
 RotorPy's anchor needs the bench extra (``.venv/bin/pip install -e '.[bench]'``); without it
@@ -23,6 +24,7 @@ import time
 from pathlib import Path
 
 from floors import ENV, read_results, summary_markdown, summary_rows
+from machine import blas_kernel, describe
 
 HERE = Path(__file__).resolve().parent
 
@@ -43,6 +45,10 @@ def main() -> int:
     rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
     results = out / "results.jsonl"  # each benchmark's headline figures (floors.report)
     results.write_text("", encoding="utf-8")
+    # the settings the figures depend on (the same code moves up to 1.6x with the hour)
+    machine = "\n".join(describe(os.environ, blas=blas_kernel())) + "\n"
+    (out / "machine.txt").write_text(machine, encoding="utf-8")
+    print(f"=== machine (also in {out / 'machine.txt'}):\n{machine}", end="", flush=True)
     plan = [
         ("step_costs", []),
         ("plant_costs", []),
