@@ -59,9 +59,7 @@ def describe(env: Mapping[str, str], proc: Path = Path("/proc"), sys_: Path = Pa
         v = _read(idle / name)
         if v:
             out.append(f"cpuidle {name}: {v}")
-    knobs = sorted((proc / "sys/kernel").glob("sched_*")) if (proc / "sys/kernel").is_dir() \
-        else []
-    for p in knobs:
+    for p in sorted((proc / "sys/kernel").glob("sched_*")):  # (none if the folder is not there)
         v = _read(p)
         if v is not None and "\n" not in v:
             out.append(f"kernel.{p.name}: {v}")
